@@ -1,0 +1,186 @@
+"""Typed failures shared by every stage.
+
+Three families:
+
+* :class:`ConfigError`: a bad parameter or config key. The message names the key and the fix.
+* :class:`DatasetError`: a missing, corrupt or malformed input file. The message names the path and what
+  was expected there.
+* :class:`ObjectSkip` and its subclasses: one object of a frame cannot be described (empty mask, no valid
+  depth, too few points, longer than the slicing range, ...). Callers catch exactly these, count them with a
+  :class:`SkipCounter` and report the counts at the end of a run; nothing is dropped silently.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping
+
+
+class Thor2Error(Exception):
+    """Base class of every error raised on purpose by thor2exp."""
+
+
+class ConfigError(Thor2Error, ValueError):
+    """A parameter or config key is invalid. The message says which key and how to fix it."""
+
+
+class DatasetError(Thor2Error):
+    """An input file or folder is missing, corrupt or malformed.
+
+    Parameters
+    ----------
+    path:
+        The offending file or folder.
+    problem:
+        What is wrong and what was expected, e.g. ``"missing; expected <root>/<video>/images/"``.
+    """
+
+    def __init__(self, path: Any, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class CacheError(Thor2Error):
+    """A cache entry cannot be written or read (corrupt entries are recomputed, not raised)."""
+
+
+class ObjectSkip(Thor2Error):
+    """One object cannot be turned into a descriptor. Counted per :attr:`reason`, never silently dropped.
+
+    Subclasses set :attr:`reason`, a short stable snake_case code used as the counter key.
+    """
+
+    reason: str = "object_skip"
+
+    def __init__(self, message: str, **context: Any):
+        self.context = dict(context)
+        detail = ", ".join(f"{k}={v}" for k, v in sorted(self.context.items()))
+        super().__init__(f"[{self.reason}] {message}" + (f" ({detail})" if detail else ""))
+
+
+class EmptyMask(ObjectSkip):
+    """The instance mask selects no pixel."""
+
+    reason = "empty_mask"
+
+
+class NoValidDepth(ObjectSkip):
+    """Every masked pixel has invalid depth (0, NaN, or outside the depth window)."""
+
+    reason = "no_valid_depth"
+
+
+class TooFewPoints(ObjectSkip):
+    """Fewer points than a filter or a geometric step needs (outlier filter, convex hull, ...)."""
+
+    reason = "too_few_points"
+
+
+class ExtentOverflow(ObjectSkip):
+    """The object is longer than the slicing / rasterisation range (THOR: x > 0.75 scaled after the tilt)."""
+
+    reason = "extent_overflow"
+
+
+class RasterOverflow(ObjectSkip):
+    """The footprint does not fit the 224 x 224 view-normalisation raster (extent >= 0.9 units)."""
+
+    reason = "raster_overflow"
+
+
+class EmptyDiagram(ObjectSkip):
+    """Every persistence pair of a slice was removed by the test-time persistence filter."""
+
+    reason = "empty_diagram"
+
+
+class DegenerateGeometry(ObjectSkip):
+    """The points are degenerate for a geometric step (coplanar / collinear for the convex hull, ...)."""
+
+    reason = "degenerate_geometry"
+
+
+class CorruptInput(ObjectSkip):
+    """A frame file of this object could not be decoded (counted per object when a reader is lenient)."""
+
+    reason = "corrupt_input"
+
+
+class UnknownClass(ObjectSkip):
+    """An instance's class name is not in the model's class list and no alias maps it."""
+
+    reason = "unknown_class"
+
+
+@dataclass
+class SkipCounter:
+    """Counts skipped objects per reason (and optionally per tag such as class or condition).
+
+    >>> c = SkipCounter(); c.add(TooFewPoints("x")); c.total
+    1
+    """
+
+    by_reason: Counter = field(default_factory=Counter)
+    by_tag: dict[str, Counter] = field(default_factory=dict)
+    examples: dict[str, str] = field(default_factory=dict)
+
+    def add(self, skip: ObjectSkip | str, **tags: Any) -> None:
+        reason = skip if isinstance(skip, str) else skip.reason
+        self.by_reason[reason] += 1
+        if not isinstance(skip, str) and reason not in self.examples:
+            self.examples[reason] = str(skip)
+        for name, value in tags.items():
+            self.by_tag.setdefault(name, Counter())[(reason, str(value))] += 1
+
+    def merge(self, other: "SkipCounter") -> "SkipCounter":
+        self.by_reason.update(other.by_reason)
+        for name, counts in other.by_tag.items():
+            self.by_tag.setdefault(name, Counter()).update(counts)
+        for reason, ex in other.examples.items():
+            self.examples.setdefault(reason, ex)
+        return self
+
+    @property
+    def total(self) -> int:
+        return int(sum(self.by_reason.values()))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "total": self.total,
+            "by_reason": dict(sorted(self.by_reason.items())),
+            "by_tag": {
+                name: {f"{r}|{v}": n for (r, v), n in sorted(c.items())} for name, c in sorted(self.by_tag.items())
+            },
+            "examples": dict(sorted(self.examples.items())),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "SkipCounter":
+        out = cls()
+        out.by_reason.update(d.get("by_reason", {}))
+        for name, flat in d.get("by_tag", {}).items():
+            c = Counter()
+            for key, n in flat.items():
+                r, _, v = key.partition("|")
+                c[(r, v)] = n
+            out.by_tag[name] = c
+        out.examples.update(d.get("examples", {}))
+        return out
+
+    def summary(self) -> str:
+        if not self.total:
+            return "skipped objects: 0"
+        parts = ", ".join(f"{r}={n}" for r, n in sorted(self.by_reason.items()))
+        return f"skipped objects: {self.total} ({parts})"
+
+
+def require_keys(mapping: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
+    """Raise :class:`ConfigError` naming every key of ``mapping`` not in ``allowed`` (typos must fail)."""
+    allowed = set(allowed)
+    bad = sorted(set(mapping) - allowed)
+    if bad:
+        raise ConfigError(
+            f"{where}: unknown key(s) {bad}; allowed keys are {sorted(allowed)}. Check the spelling in your config."
+        )

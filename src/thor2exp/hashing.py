@@ -1,0 +1,64 @@
+"""Stable content hashes for parameters, configs and file manifests (cache keys, artifact keys)."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+
+def _canonical(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): _canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(obj, (list, tuple)):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return {"__ndarray__": hashlib.sha256(np.ascontiguousarray(obj).tobytes()).hexdigest(),
+                "dtype": str(obj.dtype), "shape": list(obj.shape)}
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, float):
+        # repr round-trips exactly; json would too, but be explicit about -0.0 / nan.
+        return {"__float__": repr(obj)}
+    if isinstance(obj, Path):
+        return str(obj)
+    if obj is None or isinstance(obj, (bool, int, str)):
+        return obj
+    try:  # OmegaConf containers
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(obj, (DictConfig, ListConfig)):
+            return _canonical(OmegaConf.to_container(obj, resolve=True))
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(f"cannot hash value of type {type(obj).__name__}: {obj!r}")
+
+
+def canonical_json(obj: Any) -> str:
+    """JSON text that is identical for equal values (sorted keys, exact floats)."""
+    return json.dumps(_canonical(obj), sort_keys=True, separators=(",", ":"))
+
+
+def stable_hash(*parts: Any, length: int = 16) -> str:
+    """Hex digest (``length`` chars) of the canonical JSON of ``parts``."""
+    h = hashlib.sha256(canonical_json(list(parts)).encode()).hexdigest()
+    return h[:length]
+
+
+def file_manifest(paths: Iterable[Path], root: Path | None = None) -> list[tuple[str, int, int]]:
+    """(relative path, size, mtime_ns) per file, sorted: a cheap manifest of the inputs of a stage."""
+    out = []
+    for p in paths:
+        p = Path(p)
+        st = p.stat()
+        rel = str(p.relative_to(root)) if root is not None else str(p)
+        out.append((rel, int(st.st_size), int(st.st_mtime_ns)))
+    return sorted(out)

@@ -1,0 +1,80 @@
+"""Provenance written next to every run's results: resolved config, library versions, git commit."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Mapping
+
+_PACKAGES = (
+    "thor2exp", "numpy", "scipy", "torch", "lightning", "torchmetrics", "hydra-core", "omegaconf", "open3d-cpu",
+    "kmapper", "colour-science", "gudhi", "persim", "scikit-learn", "opencv-python-headless", "wandb",
+)
+
+
+def library_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def git_commit(repo: Path | None = None) -> dict[str, Any]:
+    """HEAD commit and whether the work tree is dirty; ``{"commit": None}`` outside a git checkout."""
+    repo = Path(repo) if repo is not None else Path(__file__).resolve().parents[2]
+    try:
+        sha = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain"], capture_output=True, text=True,
+                               timeout=10, check=True).stdout.strip() != ""
+        return {"commit": sha, "dirty": dirty}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (no torn files on a crash)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_run_info(run_dir: Path, config: Mapping[str, Any] | Any, extra: Mapping[str, Any] | None = None) -> Path:
+    """Write ``run_info.json`` (config, versions, git, command line, time) into ``run_dir``; returns its path."""
+    try:
+        from omegaconf import DictConfig, OmegaConf
+
+        if isinstance(config, DictConfig):
+            config = OmegaConf.to_container(config, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    info = {
+        "created": datetime.now(timezone.utc).isoformat(),
+        "argv": sys.argv,
+        "config": config,
+        "versions": library_versions(),
+        "git": git_commit(),
+        "platform": platform.platform(),
+    }
+    if extra:
+        info.update(extra)
+    path = Path(run_dir) / "run_info.json"
+    atomic_write_text(path, json.dumps(info, indent=2, sort_keys=True, default=str))
+    return path

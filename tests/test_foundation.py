@@ -1,0 +1,63 @@
+"""Foundation: typed errors, skip counting, stable hashes, run info, intrinsics."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from thor2exp.camera import Intrinsics
+from thor2exp.errors import ConfigError, DatasetError, SkipCounter, TooFewPoints, EmptyMask, require_keys
+from thor2exp.hashing import canonical_json, stable_hash
+from thor2exp.runinfo import write_run_info
+
+
+def test_skip_counter_counts_and_round_trips():
+    c = SkipCounter()
+    c.add(TooFewPoints("only 3 points", n=3), cls="mug")
+    c.add(EmptyMask("no pixels"), cls="bowl")
+    c.add(TooFewPoints("only 5 points", n=5), cls="mug")
+    assert c.total == 3
+    assert c.by_reason == {"too_few_points": 2, "empty_mask": 1}
+    back = SkipCounter.from_dict(json.loads(json.dumps(c.to_dict())))
+    assert back.to_dict() == c.to_dict()
+    assert "too_few_points=2" in c.summary()
+
+
+def test_dataset_error_names_path():
+    e = DatasetError("/x/y.png", "missing; expected a depth image")
+    assert "/x/y.png" in str(e) and "expected" in str(e)
+
+
+def test_require_keys_rejects_typos():
+    require_keys({"eps": 1}, ["eps", "min_samples"], "colornet")
+    with pytest.raises(ConfigError, match="epss"):
+        require_keys({"epss": 1}, ["eps", "min_samples"], "colornet")
+
+
+def test_stable_hash_is_order_and_type_stable():
+    a = stable_hash({"a": 1, "b": [0.1, 2]})
+    b = stable_hash({"b": [0.1, 2], "a": 1})
+    assert a == b
+    assert stable_hash({"a": 1.0}) != stable_hash({"a": 1.0000000001})
+    assert stable_hash(np.arange(3)) == stable_hash(np.arange(3))
+    assert canonical_json(-0.0) != canonical_json(0.0)
+
+
+def test_intrinsics_backproject_and_validation():
+    k = Intrinsics.uwis()
+    p = k.backproject(np.array([k.cy]), np.array([k.cx + k.fx]), np.array([2.0]))
+    np.testing.assert_allclose(p, [[2.0, 0.0, 2.0]])
+    f = Intrinsics.from_hfov(800, 600, 40.0)
+    assert abs(f.fx - 1099.0) < 1.0
+    with pytest.raises(ConfigError):
+        Intrinsics(0, 1, 0, 0, 10, 10)
+
+
+def test_run_info_records_config_versions_git(tmp_path):
+    p = write_run_info(tmp_path, {"seed": 0})
+    info = json.loads(p.read_text())
+    assert info["config"] == {"seed": 0}
+    assert info["versions"]["numpy"] == np.__version__
+    assert "commit" in info["git"]
