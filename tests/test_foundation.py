@@ -61,3 +61,27 @@ def test_run_info_records_config_versions_git(tmp_path):
     assert info["config"] == {"seed": 0}
     assert info["versions"]["numpy"] == np.__version__
     assert "commit" in info["git"]
+
+
+def test_build_params_strict_nested_and_round_trip():
+    from dataclasses import dataclass, field
+
+    from thor2exp.config import build_params, params_to_dict
+
+    @dataclass(frozen=True)
+    class Inner:
+        pitch: float = 0.025
+        rng: tuple[float, float] = (-0.025, 0.775)
+
+    @dataclass(frozen=True)
+    class Outer:
+        inner: Inner = field(default_factory=Inner)
+        layers: int = 7
+        mode: str | None = None
+
+    p = build_params(Outer, {"inner": {"pitch": 1, "rng": [0, 1]}, "layers": 3})
+    assert p == Outer(Inner(1.0, (0, 1)), 3)
+    assert isinstance(p.inner.pitch, float) and isinstance(p.inner.rng, tuple)
+    assert build_params(Outer, params_to_dict(p)) == p
+    with pytest.raises(ConfigError, match=r"outer\.inner.*pitchh"):
+        build_params(Outer, {"inner": {"pitchh": 1}}, "outer")
