@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -63,21 +64,21 @@ def test_run_info_records_config_versions_git(tmp_path):
     assert "commit" in info["git"]
 
 
+@dataclass(frozen=True)
+class Inner:
+    pitch: float = 0.025
+    rng: tuple[float, float] = (-0.025, 0.775)
+
+
+@dataclass(frozen=True)
+class Outer:
+    inner: Inner = field(default_factory=Inner)
+    layers: int = 7
+    mode: str | None = None
+
+
 def test_build_params_strict_nested_and_round_trip():
-    from dataclasses import dataclass, field
-
     from thor2exp.config import build_params, params_to_dict
-
-    @dataclass(frozen=True)
-    class Inner:
-        pitch: float = 0.025
-        rng: tuple[float, float] = (-0.025, 0.775)
-
-    @dataclass(frozen=True)
-    class Outer:
-        inner: Inner = field(default_factory=Inner)
-        layers: int = 7
-        mode: str | None = None
 
     p = build_params(Outer, {"inner": {"pitch": 1, "rng": [0, 1]}, "layers": 3})
     assert p == Outer(Inner(1.0, (0, 1)), 3)
