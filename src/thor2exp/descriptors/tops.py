@@ -1,0 +1,76 @@
+"""TOPS: per-slice persistence images of an aligned cloud and the padded L-layer vector (spec §4.1-§4.5)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .params import DescriptorParams
+
+
+@dataclass(frozen=True)
+class TopsResult:
+    """Persistence images of the first ``min(n_layers, max_layers)`` slices.
+
+    Attributes
+    ----------
+    images:
+        (n_kept, 32, 32) float64, birth-major.
+    n_layers:
+        The object's true number of slices (THOR's "#layers", used by the layer choice, spec §6.4 step 22).
+    """
+
+    images: np.ndarray
+    n_layers: int
+
+
+def tops_images(points: np.ndarray, params: DescriptorParams, test_time: bool) -> TopsResult:
+    """Slices → diagrams → persistence images of an aligned cloud (spec §4.1 steps 6-7, §6.3 step 14).
+
+    Parameters
+    ----------
+    points:
+        (N, 3) float64 final aligned object points, scaled units.
+    params:
+        :class:`DescriptorParams` (``tops2`` is ignored).
+    test_time:
+        Apply the test-time persistence filter (pers ≤ 0.75) to every slice.
+
+    Raises
+    ------
+    ExtentOverflow, EmptyDiagram, TooFewPoints
+        ObjectSkip subclasses; callers count them.
+    """
+    from .fused import compute_descriptors
+
+    d = compute_descriptors(points, None, None, params, test_time)
+    return TopsResult(images=d.images, n_layers=d.n_layers)
+
+
+def tops_vector(images: np.ndarray, n_layers: int) -> np.ndarray:
+    """TOPS_L = concat(vec(PI_0), …, vec(PI_{L−1})) (spec §4.5).
+
+    Parameters
+    ----------
+    images:
+        (n, nb, np) persistence images.
+    n_layers:
+        L (THOR test: 7 → 7168 values).
+
+    Returns
+    -------
+    (L · nb · np,) float64: missing layers (n < L) are vectors of ONES, layers beyond L are dropped, and
+    ``nan_to_num`` is applied, as in THOR's ``getFeatureNewPad`` / ``getLthPIs``.
+    """
+    images = np.asarray(images, dtype=np.float64)
+    if images.ndim != 3:
+        raise ValueError(f"images must have shape (n, nb, np), got {images.shape}.")
+    if isinstance(n_layers, bool) or not isinstance(n_layers, (int, np.integer)) or n_layers < 1:
+        raise ValueError(f"n_layers must be a positive integer, got {n_layers!r}.")
+    n_layers = int(n_layers)
+    size = images.shape[1] * images.shape[2]
+    out = np.ones((n_layers, size))
+    k = min(n_layers, images.shape[0])
+    out[:k] = images[:k].reshape(k, size)
+    return np.nan_to_num(out.reshape(-1), copy=False)
