@@ -86,3 +86,12 @@ def test_build_params_strict_nested_and_round_trip():
     assert build_params(Outer, params_to_dict(p)) == p
     with pytest.raises(ConfigError, match=r"outer\.inner.*pitchh"):
         build_params(Outer, {"inner": {"pitchh": 1}}, "outer")
+
+
+def test_errors_survive_process_boundaries():
+    import pickle  # only to emulate multiprocessing's transport; never used for files
+
+    e = pickle.loads(pickle.dumps(DatasetError("/a/b.png", "corrupt")))
+    assert isinstance(e, DatasetError) and e.path == "/a/b.png" and e.problem == "corrupt"
+    s = pickle.loads(pickle.dumps(TooFewPoints("only 3", n=3)))
+    assert isinstance(s, TooFewPoints) and s.context == {"n": 3} and str(s) == str(TooFewPoints("only 3", n=3))

@@ -41,6 +41,9 @@ class DatasetError(Thor2Error):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
 
+    def __reduce__(self):  # so the error survives a trip back from a worker process
+        return (type(self), (self.path, self.problem))
+
 
 class CacheError(Thor2Error):
     """A cache entry cannot be written or read (corrupt entries are recomputed, not raised)."""
@@ -55,9 +58,17 @@ class ObjectSkip(Thor2Error):
     reason: str = "object_skip"
 
     def __init__(self, message: str, **context: Any):
+        self.message = message
         self.context = dict(context)
         detail = ", ".join(f"{k}={v}" for k, v in sorted(self.context.items()))
         super().__init__(f"[{self.reason}] {message}" + (f" ({detail})" if detail else ""))
+
+    def __reduce__(self):  # keep the type, message and context across process pools
+        return (_rebuild_skip, (type(self), self.message, self.context))
+
+
+def _rebuild_skip(cls: type, message: str, context: dict) -> "ObjectSkip":
+    return cls(message, **context)
 
 
 class EmptyMask(ObjectSkip):
