@@ -1,0 +1,134 @@
+"""Decoding of the image, YAML and JSON files of the datasets, with typed errors naming the file.
+
+Images are decoded with ``cv2.imread(path, cv2.IMREAD_UNCHANGED)``, which keeps the bit depth (uint16 depth
+and OCID labels) and returns colour images in B, G, R order; :func:`read_rgb` converts to R, G, B. A PNG that is
+a standard RGB PNG on disk (UW-IS, our renders and scenes, OCID: written by OpenCV from BGR arrays, hence standard
+RGB PNGs) is therefore returned with its true colours. ``swap_rb=True`` is for files whose red and blue channels
+were swapped when they were written.
+
+Every function raises ``error(path, problem)``; readers pass :class:`~thor2exp.data.frames.FrameDecodeError`
+for per-frame files (counted when lenient) and :class:`~thor2exp.errors.DatasetError` for root files.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+
+from ..errors import DatasetError
+from .frames import FrameDecodeError
+
+__all__ = ["read_image", "read_rgb", "read_depth_m", "read_label_image", "read_mask", "read_yaml", "read_json",
+           "label_ids"]
+
+
+def label_ids(labels: np.ndarray) -> list[int]:
+    """Sorted distinct values > 0 of a non-negative (H, W) integer label image (a bincount: ~5x faster than
+    ``np.unique`` on 1280 x 720)."""
+    counts = np.bincount(np.asarray(labels).ravel())
+    return [int(k) for k in np.flatnonzero(counts) if k > 0]
+
+
+def read_image(path: Path, error: type[DatasetError] = FrameDecodeError) -> np.ndarray:
+    """Raw ``cv2.imread(IMREAD_UNCHANGED)`` array; raises ``error`` when the file is missing or undecodable."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise error(path, "cannot be decoded as an image (corrupt or truncated file); re-extract or re-render it")
+    return img
+
+
+def read_rgb(path: Path, *, swap_rb: bool = False, shape: tuple[int, int] | None = None,
+             error: type[DatasetError] = FrameDecodeError) -> np.ndarray:
+    """8-bit colour image -> (H, W, 3) uint8 in R, G, B order.
+
+    A 4-channel (BGRA) file loses its alpha channel. ``shape`` = expected (H, W), checked when given.
+    """
+    img = read_image(path, error)
+    if img.dtype != np.uint8:
+        raise error(path, f"colour image has dtype {img.dtype}; expected 8-bit (uint8) RGB")
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise error(path, f"colour image has shape {img.shape}; expected (H, W, 3) 8-bit RGB")
+    if img.shape[2] == 4:
+        code = cv2.COLOR_BGRA2BGR if swap_rb else cv2.COLOR_BGRA2RGB
+    else:
+        code = None if swap_rb else cv2.COLOR_BGR2RGB  # cv2 gives B, G, R
+    rgb = np.ascontiguousarray(img) if code is None else cv2.cvtColor(img, code)
+    _check_shape(path, rgb.shape[:2], shape, error)
+    return rgb
+
+
+def read_depth_m(path: Path, *, units_per_m: float, shape: tuple[int, int] | None = None,
+                 error: type[DatasetError] = FrameDecodeError) -> np.ndarray:
+    """uint16 depth PNG (``units_per_m`` units per metre, 0 = invalid) -> (H, W) float32 metres (0 stays 0)."""
+    img = read_image(path, error)
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise error(path, f"depth image has dtype {img.dtype} and shape {img.shape}; expected a single-channel "
+                          f"uint16 PNG ({units_per_m:g} units per metre, 0 = invalid)")
+    _check_shape(path, img.shape, shape, error)
+    return (img.astype(np.float64) / float(units_per_m)).astype(np.float32)
+
+
+def read_label_image(path: Path, *, dtypes: tuple[type, ...] = (np.uint8,), shape: tuple[int, int] | None = None,
+                     error: type[DatasetError] = FrameDecodeError) -> np.ndarray:
+    """Single-channel label PNG of one of ``dtypes`` -> (H, W) int32 (values unchanged)."""
+    img = read_image(path, error)
+    if img.ndim != 2 or img.dtype not in tuple(np.dtype(d) for d in dtypes):
+        want = " or ".join(np.dtype(d).name for d in dtypes)
+        raise error(path, f"label image has dtype {img.dtype} and shape {img.shape}; expected a single-channel "
+                          f"{want} PNG (0 = background, k > 0 = instance id)")
+    _check_shape(path, img.shape, shape, error)
+    return img.astype(np.int32)
+
+
+def read_mask(path: Path, *, shape: tuple[int, int] | None = None,
+              error: type[DatasetError] = FrameDecodeError) -> np.ndarray:
+    """Single-channel 8-bit or 16-bit mask PNG -> (H, W) bool (non-zero = object)."""
+    img = read_image(path, error)
+    if img.ndim == 3 and img.shape[2] in (3, 4) and np.array_equal(img[:, :, 0], img[:, :, 1]) \
+            and np.array_equal(img[:, :, 0], img[:, :, 2]):
+        img = img[:, :, 0]  # grey saved as 3 equal channels
+    if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
+        raise error(path, f"mask has dtype {img.dtype} and shape {img.shape}; expected a single-channel 8/16-bit "
+                          f"PNG (non-zero = object)")
+    _check_shape(path, img.shape, shape, error)
+    return img > 0
+
+
+def read_yaml(path: Path, error: type[DatasetError] = FrameDecodeError) -> Any:
+    """``yaml.safe_load`` of a file; malformed YAML raises ``error`` naming the file and the YAML problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    try:
+        with open(path, "r", encoding="utf-8") as f:
+            return yaml.safe_load(f)
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise error(path, f"malformed YAML ({str(e).splitlines()[0]}); fix or regenerate the file") from None
+
+
+def read_json(path: Path, error: type[DatasetError] = FrameDecodeError) -> Any:
+    """``json.load`` of a file; malformed JSON raises ``error`` naming the file, line and column."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "file is missing")
+    try:
+        with open(path, "r", encoding="utf-8") as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise error(path, f"malformed JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except UnicodeDecodeError as e:
+        raise error(path, f"not UTF-8 text ({e.reason})") from None
+
+
+def _check_shape(path: Path, got: tuple[int, ...], want: tuple[int, int] | None, error: type[DatasetError]) -> None:
+    if want is not None and tuple(got[:2]) != tuple(want):
+        raise error(path, f"image is {got[1]}x{got[0]} (W x H); expected {want[1]}x{want[0]} like the other files "
+                          f"of this frame / the dataset's intrinsics")

@@ -1,0 +1,423 @@
+"""Reader of UW-IS Occluded (spec §6.1, §7) and of our generated cluttered scenes (same layout, docs/FORMATS.md).
+
+Layout (after the authors' ``reorganizeUWISOccluded.sh``)::
+
+    <root>/dataset.yaml                       optional (our scenes): classes, intrinsics, generator, ...
+    <root>/<video_id>/images/<fid>_rgb.png    8-bit RGB, 1280 x 720 (UW-IS)
+    <root>/<video_id>/images/<fid>_depth.png  uint16 millimetres, aligned to colour, 0 = invalid
+    <root>/<video_id>/images/<fid>_labels.png 8-bit grey, 0 = background, k > 0 = instance id
+    <root>/<video_id>/images/<fid>_poses.yaml mapping object_name -> {label: k, ...}
+
+Conditions are decoded from the video id with the §7 table: environment (warehouse < 167 <= lounge), light (1/2),
+occlusion level (1/2/3 = the paper's none/low/high, [I]) and category (kitchen/food/tools). Frames of a video are
+in ``sorted(glob('*_poses.yaml'))`` order as in the reference; videos in ascending id.
+
+``dataset.yaml`` (thor2exp extension; every key optional)::
+
+    format: thor2exp.scenes          # informational
+    version: 1
+    classes: [red_box, ...]          # the model classes (default: the 17 UW-IS classes)
+    ignored_classes: [...]           # present but never evaluated (default: ice_cream, hot_sauce, chips_can)
+    intrinsics: {fx: .., fy: .., cx: .., cy: .., width: .., height: ..}   # default: UW-IS camera
+    depth_units_per_m: 1000          # depth PNG units per metre (default 1000 = millimetres)
+    generator: {...}                 # free-form provenance (seed, config, ...), not read
+    videos: {...}                    # free-form per-video notes, not read
+
+Explicit constructor arguments win over ``dataset.yaml``, which wins over the UW-IS defaults.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ..camera import Intrinsics
+from ..errors import ConfigError, DatasetError, EmptyMask, ObjectSkip, UnknownClass
+from .frames import ClassMap, Frame, FrameDecodeError, FrameReader, check_filter
+from .imageio import label_ids, read_depth_m, read_label_image, read_rgb, read_yaml
+
+__all__ = [
+    "UWIS_CLASSES",
+    "UWIS_NEVER_EVALUATED",
+    "ENVIRONMENTS",
+    "LIGHTS",
+    "OCCLUSION_LEVELS",
+    "OCCLUSION_NAMES",
+    "CATEGORIES",
+    "VideoConditions",
+    "UWIS_VIDEO_TABLE",
+    "decode_video",
+    "select_videos",
+    "UWISReader",
+]
+
+#: The 17 evaluated classes; class id = index (spec §7, Appendix B).
+UWIS_CLASSES = (
+    "potted_meat_can", "screw_driver", "padlock", "mug", "tomato_soup", "mustard_bottle", "bowl", "foam_brick",
+    "scissors", "bleach_cleanser", "tennis_ball", "spoon", "pitcher_base", "clamp", "plate", "hammer", "gelatin_box",
+)
+#: Present in the scenes but never evaluated (spec §6.1).
+UWIS_NEVER_EVALUATED = ("ice_cream", "hot_sauce", "chips_can")
+ENVIRONMENTS = ("warehouse", "lounge")
+LIGHTS = (1, 2)
+OCCLUSION_LEVELS = (1, 2, 3)
+#: Occlusion ("separation") level -> the paper's name [I] (spec §7).
+OCCLUSION_NAMES = {1: "none", 2: "low", 3: "high"}
+CATEGORIES = ("kitchen", "food", "tools")
+
+# Spec §7 table: (light, level) -> category -> (warehouse, warehouse, lounge, lounge) video ids.
+_TABLE: dict[tuple[int, int], dict[str, tuple[int, int, int, int]]] = {
+    (1, 1): {"kitchen": (41, 42, 176, 177), "food": (32, 33, 167, 168), "tools": (50, 51, 185, 186)},
+    (1, 2): {"kitchen": (44, 45, 179, 180), "food": (35, 36, 170, 171), "tools": (53, 54, 188, 189)},
+    (1, 3): {"kitchen": (46, 48, 182, 183), "food": (38, 39, 173, 174), "tools": (56, 57, 191, 192)},
+    (2, 1): {"kitchen": (68, 69, 203, 204), "food": (77, 78, 212, 213), "tools": (59, 60, 194, 195)},
+    (2, 2): {"kitchen": (71, 72, 206, 207), "food": (80, 81, 215, 216), "tools": (62, 63, 197, 198)},
+    (2, 3): {"kitchen": (74, 75, 209, 210), "food": (83, 84, 218, 219), "tools": (65, 66, 200, 201)},
+}
+
+
+@dataclass(frozen=True)
+class VideoConditions:
+    """Recording conditions of one UW-IS video (spec §7)."""
+
+    video: int
+    environment: str
+    light: int
+    occlusion: int
+    category: str
+
+    @property
+    def occlusion_name(self) -> str:
+        """``none`` / ``low`` / ``high`` (the paper's names for levels 1 / 2 / 3)."""
+        return OCCLUSION_NAMES[self.occlusion]
+
+    def tags(self) -> dict[str, Any]:
+        return {"video": self.video, "environment": self.environment, "light": self.light,
+                "occlusion_level": self.occlusion, "occlusion": self.occlusion_name, "category": self.category}
+
+
+def _environment_of(video: int) -> str:
+    return "warehouse" if video < 167 else "lounge"
+
+
+def _build_table() -> dict[int, VideoConditions]:
+    out: dict[int, VideoConditions] = {}
+    for (light, level), cells in _TABLE.items():
+        for category, ids in cells.items():
+            for vid in ids:
+                out[vid] = VideoConditions(vid, _environment_of(vid), light, level, category)
+    return dict(sorted(out.items()))
+
+
+#: Every evaluated video id (72) -> its conditions.
+UWIS_VIDEO_TABLE: dict[int, VideoConditions] = _build_table()
+
+
+def decode_video(video: int | str) -> VideoConditions:
+    """Conditions of UW-IS video ``video`` (an id of the spec §7 table); ConfigError for any other id."""
+    try:
+        vid = int(video)
+    except (TypeError, ValueError):
+        raise ConfigError(f"video id {video!r} is not an integer") from None
+    if vid not in UWIS_VIDEO_TABLE:
+        raise ConfigError(f"video id {vid} is not one of the 72 evaluated UW-IS videos (spec §7 table); "
+                          f"valid ids: {sorted(UWIS_VIDEO_TABLE)}")
+    return UWIS_VIDEO_TABLE[vid]
+
+
+def _norm_occlusions(values: Any) -> tuple[int, ...] | None:
+    if values is None:
+        return None
+    if isinstance(values, (str, int)):
+        values = (values,)
+    by_name = {v: k for k, v in OCCLUSION_NAMES.items()}
+    out = []
+    for v in values:
+        if isinstance(v, str) and v.lower() in by_name:
+            out.append(by_name[v.lower()])
+        elif isinstance(v, str) and re.fullmatch(r"level[123]", v.lower()):
+            out.append(int(v[-1]))
+        else:
+            out.append(v)
+    return check_filter("occlusions", out, OCCLUSION_LEVELS)
+
+
+def select_videos(environments: Sequence[str] | None = None, lights: Sequence[int] | None = None,
+                  occlusions: Sequence[int | str] | None = None, categories: Sequence[str] | None = None
+                  ) -> list[int]:
+    """Ascending video ids of the §7 table matching every given filter (``None`` = no filter).
+
+    ``occlusions`` accepts levels 1/2/3, ``level1``..``level3`` or ``none``/``low``/``high``.
+    """
+    envs = check_filter("environments", environments, ENVIRONMENTS)
+    lts = check_filter("lights", lights, LIGHTS)
+    occ = _norm_occlusions(occlusions)
+    cats = check_filter("categories", categories, CATEGORIES)
+    return [v for v, c in UWIS_VIDEO_TABLE.items()
+            if (envs is None or c.environment in envs) and (lts is None or c.light in lts)
+            and (occ is None or c.occlusion in occ) and (cats is None or c.category in cats)]
+
+
+_DATASET_YAML_KEYS = ("format", "version", "classes", "ignored_classes", "intrinsics", "depth_units_per_m",
+                      "generator", "videos")
+_SUFFIXES = ("rgb.png", "depth.png", "labels.png", "poses.yaml")
+
+
+class UWISReader(FrameReader):
+    """UW-IS Occluded / generated scenes reader.
+
+    Parameters
+    ----------
+    root:
+        The folder holding ``<video_id>/images/``.
+    environments, lights, occlusions, categories:
+        Condition filters (``None`` = all); see :func:`select_videos`.
+    videos:
+        Explicit video ids (must be in the §7 table); intersected with the filters.
+    classes, aliases, ignored:
+        Model classes (default: ``dataset.yaml``'s, else :data:`UWIS_CLASSES`), dataset-name aliases, and
+        never-evaluated names (default: ``dataset.yaml``'s ``ignored_classes``, else :data:`UWIS_NEVER_EVALUATED`).
+    intrinsics:
+        Override (an :class:`~thor2exp.camera.Intrinsics` or a mapping); default ``dataset.yaml``'s, else UW-IS's.
+    depth_units_per_m:
+        Override of the depth PNG scale (default ``dataset.yaml``'s, else 1000 = millimetres).
+    require_all:
+        Every selected video must be present under ``root`` (default: use those present, list the others in
+        :attr:`missing_videos`).
+    strict:
+        Raise on corrupt frames, empty masks and unknown classes instead of counting them.
+
+    Folders under ``root`` that are not ids of the table (other videos, ``temp``, ...) are not read; they are
+    listed in :attr:`unlisted`.
+    """
+
+    dataset = "uwis"
+
+    def __init__(self, root: str | Path, environments: Sequence[str] | None = None,
+                 lights: Sequence[int] | None = None, occlusions: Sequence[int | str] | None = None,
+                 categories: Sequence[str] | None = None, videos: Sequence[int] | None = None,
+                 classes: Sequence[str] | None = None, aliases: Mapping[str, str] | None = None,
+                 ignored: Sequence[str] | None = None, intrinsics: Intrinsics | Mapping[str, Any] | None = None,
+                 depth_units_per_m: float | None = None, require_all: bool = False, strict: bool = False):
+        self._selected = select_videos(environments, lights, occlusions, categories)
+        if videos is not None:
+            if isinstance(videos, (int, str)):
+                videos = [videos]
+            wanted = [decode_video(v).video for v in videos]
+            self._selected = [v for v in self._selected if v in set(wanted)]
+            if not self._selected:
+                raise ConfigError(f"videos {list(wanted)} match none of the condition filters")
+        self._opts = dict(classes=classes, aliases=aliases, ignored=ignored, intrinsics=intrinsics,
+                          depth_units_per_m=depth_units_per_m)
+        self.require_all = bool(require_all)
+        self.missing_videos: list[int] = []
+        self.unlisted: list[str] = []
+        self.dataset_yaml: dict[str, Any] = {}
+        self._files: dict[str, tuple[Path, Path, Path, Path]] = {}
+        self._conditions: dict[str, VideoConditions] = {}
+        super().__init__(root, strict=strict)
+
+    # -- configuration from dataset.yaml --------------------------------------------------------------------
+    def _read_dataset_yaml(self) -> None:
+        path = self.root / "dataset.yaml"
+        meta: dict[str, Any] = {}
+        if path.exists():
+            meta = read_yaml(path, error=DatasetError)
+            if meta is None:
+                meta = {}
+            if not isinstance(meta, dict):
+                raise DatasetError(path, f"expected a mapping with keys among {list(_DATASET_YAML_KEYS)}")
+            bad = sorted(set(meta) - set(_DATASET_YAML_KEYS))
+            if bad:
+                raise DatasetError(path, f"unknown key(s) {bad}; allowed: {list(_DATASET_YAML_KEYS)}")
+        self.dataset_yaml = meta
+        o = self._opts
+        classes = o["classes"] if o["classes"] is not None else meta.get("classes", UWIS_CLASSES)
+        ignored = o["ignored"] if o["ignored"] is not None else meta.get("ignored_classes", UWIS_NEVER_EVALUATED)
+        for key, val in (("classes", classes), ("ignored_classes", ignored)):
+            if not isinstance(val, (list, tuple)) or not all(isinstance(c, str) for c in val):
+                raise DatasetError(path, f"`{key}` must be a list of class names")
+        try:
+            self.class_map = ClassMap(tuple(classes), o["aliases"] or {}, tuple(ignored))
+        except ConfigError as e:
+            if o["classes"] is None and "classes" in meta:
+                raise DatasetError(path, str(e)) from None
+            raise
+        intr = o["intrinsics"]
+        if intr is None and "intrinsics" in meta:
+            if not isinstance(meta["intrinsics"], dict):
+                raise DatasetError(path, "`intrinsics` must be a mapping fx, fy, cx, cy, width, height")
+            try:
+                intr = Intrinsics.from_dict(meta["intrinsics"])
+            except (ConfigError, TypeError, ValueError) as e:
+                raise DatasetError(path, f"`intrinsics` is invalid: {e}") from None
+        if intr is None:
+            intr = Intrinsics.uwis()
+        elif not isinstance(intr, Intrinsics):
+            intr = Intrinsics.from_dict(dict(intr))
+        self.intrinsics: Intrinsics = intr
+        scale = o["depth_units_per_m"] if o["depth_units_per_m"] is not None else meta.get("depth_units_per_m", 1000)
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
+            raise DatasetError(path, f"`depth_units_per_m` is {scale!r}; expected a positive number")
+        self.depth_units_per_m = float(scale)
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        return self.class_map.classes
+
+    @property
+    def generated(self) -> bool:
+        """True when ``dataset.yaml`` is present (our generated scenes)."""
+        return (self.root / "dataset.yaml").is_file()
+
+    # -- scanning -------------------------------------------------------------------------------------------
+    def _scan(self) -> list[str]:
+        self._read_dataset_yaml()
+        present: dict[int, Path] = {}
+        self.unlisted = []
+        for d in sorted(self.root.iterdir()):
+            if not d.is_dir():
+                continue
+            if d.name.isdigit() and int(d.name) in UWIS_VIDEO_TABLE:
+                vid = int(d.name)
+                if vid in present:
+                    raise DatasetError(d, f"two folders name video {vid} ({present[vid].name} and {d.name}); keep one")
+                present[vid] = d
+            else:
+                self.unlisted.append(d.name)
+        self.missing_videos = [v for v in self._selected if v not in present]
+        if self.require_all and self.missing_videos:
+            raise DatasetError(self.root / str(self.missing_videos[0]),
+                               f"missing video folder(s) {self.missing_videos}; expected <root>/<video_id>/images/ "
+                               f"for every selected video (or pass require_all=False)")
+        ids: list[str] = []
+        self._files = {}
+        self._conditions = {}
+        for vid in self._selected:
+            if vid not in present:
+                continue
+            images = present[vid] / "images"
+            if not images.is_dir():
+                raise DatasetError(images, "missing; expected <root>/<video_id>/images/ holding "
+                                           "<fid>_rgb.png, _depth.png, _labels.png, _poses.yaml")
+            fids: dict[str, set[str]] = {}
+            for p in images.iterdir():
+                for suf in _SUFFIXES:
+                    if p.name.endswith("_" + suf):
+                        fid = p.name.split("_", 1)[0]
+                        if p.name != f"{fid}_{suf}":
+                            continue  # e.g. '<fid>_extra_rgb.png' is not a frame file of this layout
+                        fids.setdefault(fid, set()).add(suf)
+            if not fids:
+                raise DatasetError(images, "holds no frames; expected <fid>_rgb.png, <fid>_depth.png, "
+                                           "<fid>_labels.png and <fid>_poses.yaml per frame")
+            cond = UWIS_VIDEO_TABLE[vid]
+            # The reference iterates sorted(glob('*.yaml')): sort by the poses file name.
+            for fid in sorted(fids, key=lambda f: f + "_poses.yaml"):
+                missing = [s for s in _SUFFIXES if s not in fids[fid]]
+                if missing:
+                    raise DatasetError(images / f"{fid}_{missing[0]}",
+                                       f"missing sibling file of frame {fid} (video {vid}); every frame needs "
+                                       f"{', '.join(f'{fid}_{s}' for s in _SUFFIXES)}")
+                frame_id = f"{vid}/{fid}"
+                self._files[frame_id] = tuple(images / f"{fid}_{s}" for s in _SUFFIXES)  # type: ignore[assignment]
+                self._conditions[frame_id] = cond
+                ids.append(frame_id)
+        return ids
+
+    def _frame_files(self, frame_id: str) -> list[Path]:
+        return list(self._files[frame_id])
+
+    def _extra_files(self) -> list[Path]:
+        p = self.root / "dataset.yaml"
+        return [p] if p.is_file() else []
+
+    def conditions(self, frame_id: str) -> VideoConditions:
+        """Recording conditions of a frame (from its video id)."""
+        return self._conditions[frame_id]
+
+    # -- decoding -------------------------------------------------------------------------------------------
+    def _read_poses(self, path: Path) -> dict[int, str]:
+        """poses.yaml -> {instance id: dataset class name}; malformed -> FrameDecodeError.
+
+        The class name is the entry's ``class`` value when present (our generated scenes: duplicates of an object
+        are keyed ``mug_2``, ``mug_3`` with ``class: mug``), else the object name itself (real UW-IS).
+        """
+        poses = read_yaml(path, error=FrameDecodeError)
+        if poses is None:
+            return {}
+        if not isinstance(poses, dict):
+            raise FrameDecodeError(path, "expected a mapping object_name -> {label: k, ...}")
+        out: dict[int, str] = {}
+        for name, entry in poses.items():
+            if not isinstance(entry, dict) or "label" not in entry:
+                raise FrameDecodeError(path, f"entry {name!r} has no `label`; expected "
+                                             f"object_name -> {{label: k, ...}}")
+            k = entry["label"]
+            if isinstance(k, bool) or not isinstance(k, int) or not 0 < k < 256:
+                raise FrameDecodeError(path, f"entry {name!r} has label {k!r}; expected an integer 1..255 "
+                                             f"(the value of its pixels in labels.png)")
+            if k in out:
+                raise FrameDecodeError(path, f"label {k} is used by both {out[k]!r} and {name!r}")
+            cls = entry.get("class", name)  # generated scenes name duplicates 'mug_2' and give their class
+            if not isinstance(cls, str):
+                raise FrameDecodeError(path, f"entry {name!r} has class {cls!r}; expected a class name")
+            out[k] = cls
+        return out
+
+    def _n_annotated(self, frame_id: str) -> int:
+        try:
+            names = self._read_poses(self._files[frame_id][3])
+        except DatasetError:
+            return 1
+        n = 0
+        for name in names.values():
+            try:
+                n += self.class_map.resolve(name) is not None
+            except UnknownClass:
+                n += 1
+        return n
+
+    def _load(self, frame_id: str) -> Frame:
+        rgb_p, depth_p, labels_p, poses_p = self._files[frame_id]
+        shape = (self.intrinsics.height, self.intrinsics.width)
+        rgb = read_rgb(rgb_p, shape=shape)
+        depth = read_depth_m(depth_p, units_per_m=self.depth_units_per_m, shape=shape)
+        labels = read_label_image(labels_p, dtypes=(np.uint8,), shape=shape)
+        names = self._read_poses(poses_p)
+        cond = self._conditions[frame_id]
+        present = set(label_ids(labels))
+        instances: dict[int, str] = {}
+        ignored: dict[int, str] = {}
+        skipped: list[ObjectSkip] = []
+        ctx = dict(frame=frame_id, video=cond.video)
+        for k in sorted(names):
+            name = names[k]
+            try:
+                cls = self.class_map.resolve(name)
+            except UnknownClass:
+                self._object_skip(UnknownClass(f"class name {name!r} (label {k}) is not a model class, an ignored "
+                                               f"class or an alias; add it to `aliases`", name=name, instance=k, **ctx),
+                                  poses_p, skipped)
+                continue
+            if cls is None:
+                ignored[k] = name
+                continue
+            if k not in present:
+                self._object_skip(EmptyMask(f"{name!r} (label {k}) has no pixel in labels.png", instance=k, **ctx),
+                                  labels_p, skipped)
+                continue
+            instances[k] = cls
+        for k in sorted(present - set(names)):
+            self._object_skip(UnknownClass(f"label {k} has pixels in labels.png but no entry in poses.yaml",
+                                           instance=k, **ctx), poses_p, skipped)
+        tags = {"dataset": self.dataset, "frame": frame_id.split("/", 1)[1], "generated": self.generated,
+                **cond.tags()}
+        return Frame(rgb=rgb, depth_m=depth, labels=labels, intrinsics=self.intrinsics, instances=instances,
+                     frame_id=frame_id, tags=tags, points=None, ignored=ignored,
+                     source_names=dict(sorted(names.items())),
+                     skipped=tuple(skipped))

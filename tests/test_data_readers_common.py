@@ -1,0 +1,169 @@
+"""Shared reader pieces: class-name mapping, image decoding, the dataset configs and build_reader."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from fabricate import make_ocid_tree, make_synthetic_library, make_uwis_tree, make_ycb_tree, small_intrinsics
+from thor2exp.data import (ClassMap, FrameReader, OCIDReader, SyntheticLibrary, UWISReader, YCBRealReader,
+                           build_reader, record_skips)
+from thor2exp.data.frames import FrameDecodeError, normalize_class_name
+from thor2exp.data.imageio import read_depth_m, read_json, read_label_image, read_mask, read_rgb
+from thor2exp.errors import ConfigError, DatasetError, SkipCounter, UnknownClass
+
+CONF = Path(__file__).resolve().parents[1] / "conf" / "dataset"
+
+
+def test_class_map_resolution():
+    cm = ClassMap(("mug", "tomato_soup", "screw_driver"), aliases={"tomato_soup_can": "tomato_soup",
+                                                                   "Coffee Mug": "mug", "sauce": "hot_sauce"},
+                  ignored=("hot_sauce",))
+    assert cm.resolve("mug") == "mug" and cm.id("screw_driver") == 2 and len(cm) == 3
+    assert cm.resolve("005_tomato_soup_can") == "tomato_soup"  # prefix stripped, then the alias
+    assert cm.resolve("coffee-mug") == "mug" and cm.resolve("Screw Driver") == "screw_driver"
+    assert cm.resolve("hot_sauce") is None and cm.resolve("sauce") is None
+    with pytest.raises(UnknownClass, match="teapot"):
+        cm.resolve("teapot")
+    with pytest.raises(UnknownClass):
+        ClassMap(("mug",), normalize=False).resolve("025_mug")
+    with pytest.raises(ConfigError, match="not one of the model classes"):
+        cm.id("bowl")
+    assert cm.to_dict()["aliases"]["sauce"] == "hot_sauce"
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(classes=()), "empty"),
+    (dict(classes=("a", "a")), "duplicate"),
+    (dict(classes=("a",), aliases={"b": "c"}), "name no model class"),
+    (dict(classes=("a",), ignored=("a",)), "also model classes"),
+])
+def test_class_map_config_errors(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        ClassMap(**kwargs)
+
+
+def test_normalize_class_name():
+    assert normalize_class_name("025_mug") == "mug"
+    assert normalize_class_name("073-b_lego_duplo") == "lego_duplo"
+    assert normalize_class_name(" Tomato Soup ") == "tomato_soup"
+    assert normalize_class_name("025_mug", strip_ycb_prefix=False) == "025_mug"
+
+
+def test_image_decoding(tmp_path):
+    from PIL import Image
+
+    rgb = np.zeros((4, 5, 3), np.uint8)
+    rgb[..., 0] = 200
+    Image.fromarray(rgb).save(tmp_path / "rgb.png")
+    assert read_rgb(tmp_path / "rgb.png")[0, 0].tolist() == [200, 0, 0]
+    assert read_rgb(tmp_path / "rgb.png", swap_rb=True)[0, 0].tolist() == [0, 0, 200]
+    rgba = np.dstack([rgb, np.full((4, 5), 7, np.uint8)])
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "rgba.png")
+    assert read_rgb(tmp_path / "rgba.png").shape == (4, 5, 3) and read_rgb(tmp_path / "rgba.png")[0, 0, 0] == 200
+    cv2.imwrite(str(tmp_path / "d.png"), np.full((4, 5), 1234, np.uint16))
+    d = read_depth_m(tmp_path / "d.png", units_per_m=1000)
+    assert d.dtype == np.float32 and d[0, 0] == np.float32(1.234)
+    with pytest.raises(FrameDecodeError, match="8-bit"):
+        read_rgb(tmp_path / "d.png")
+    with pytest.raises(FrameDecodeError, match="uint16"):
+        read_depth_m(tmp_path / "rgb.png", units_per_m=1000)
+    with pytest.raises(FrameDecodeError, match="single-channel uint8"):
+        read_label_image(tmp_path / "d.png")
+    assert read_label_image(tmp_path / "d.png", dtypes=(np.uint16,))[0, 0] == 1234
+    cv2.imwrite(str(tmp_path / "m.png"), np.dstack([np.eye(4, 5, dtype=np.uint8) * 255] * 3))
+    assert read_mask(tmp_path / "m.png").sum() == 4  # grey stored as 3 equal channels
+    with pytest.raises(FrameDecodeError, match="expected 6x4"):
+        read_mask(tmp_path / "m.png", shape=(4, 6))
+    with pytest.raises(DatasetError, match="file is missing"):
+        read_rgb(tmp_path / "none.png")
+    (tmp_path / "t.json").write_text('{"a": 1,}')
+    with pytest.raises(DatasetError, match="line 1 column 9"):
+        read_json(tmp_path / "t.json", error=DatasetError)
+
+
+def test_record_skips_and_load_or_skip(tmp_path):
+    make_uwis_tree(tmp_path, videos=(41,), frames=1, objects=(("mug", 1), ("teapot", 2)), size=(64, 48),
+                   dataset_yaml={"classes": ["mug"], "intrinsics": small_intrinsics().to_dict()})
+    r = UWISReader(tmp_path)
+    f = r.load("41/000000")  # load() is pure: nothing counted yet
+    assert r.skips.total == 0 and len(f.skipped) == 1
+    c = SkipCounter()
+    record_skips(c, f)
+    assert c.by_reason == {"unknown_class": 1} and c.by_tag["dataset"]
+    mine = SkipCounter()
+    assert r.load_or_skip("41/000000", mine) is not None and mine.total == 1 and r.skips.total == 0
+
+
+def _fabricate_all(tmp_path):
+    make_uwis_tree(tmp_path / "uwis", videos=(41,), frames=1)
+    make_uwis_tree(tmp_path / "scenes", videos=(41,), frames=1, size=(64, 48),
+                   dataset_yaml={"classes": ["mug", "bowl"], "intrinsics": small_intrinsics().to_dict()})
+    fab = make_ocid_tree(tmp_path / "ocid", frames=1)
+    (tmp_path / "map.yaml").write_text("YCB10/table/top/cuboid/seq01: {3: mug}\nYCB10/floor/bottom/curved/seq02: "
+                                       "{2: bowl}\n")
+    make_synthetic_library(tmp_path / "synthetic", azimuths=(0,), polars=(90,), size=(16, 12))
+    make_ycb_tree(tmp_path / "ycb")
+    return fab
+
+
+def test_every_dataset_config_builds_its_reader(tmp_path):
+    fab = _fabricate_all(tmp_path)
+    overrides = {
+        "uwis": {"root": str(tmp_path / "uwis")},
+        "scenes": {"root": str(tmp_path / "scenes")},
+        "ocid_ycb10": {"root": str(tmp_path / "ocid"), "class_map": str(tmp_path / "map.yaml"),
+                       "intrinsics": fab["intrinsics"].to_dict()},
+        "synthetic": {"root": str(tmp_path / "synthetic")},
+        "ycb_real": {"root": str(tmp_path / "ycb"), "fraction": 0.2},
+    }
+    kinds = {"uwis": UWISReader, "scenes": UWISReader, "ocid_ycb10": OCIDReader, "synthetic": SyntheticLibrary,
+             "ycb_real": YCBRealReader}
+    assert sorted(p.stem for p in CONF.glob("*.yaml")) == sorted(kinds)
+    for name, over in overrides.items():
+        cfg = OmegaConf.merge(OmegaConf.load(CONF / f"{name}.yaml"), over)
+        reader = build_reader(cfg)
+        assert isinstance(reader, kinds[name])
+        if isinstance(reader, FrameReader):
+            assert len(reader) >= 1 and next(iter(reader)).frame_id == reader.frame_ids()[0]
+        else:
+            assert len(reader.view_keys()) == 2
+    assert build_reader(OmegaConf.merge(OmegaConf.load(CONF / "scenes.yaml"), overrides["scenes"])).classes == \
+        ("mug", "bowl")
+
+
+def test_hydra_instantiate_matches_build_reader(tmp_path):
+    from hydra.utils import instantiate
+
+    make_ycb_tree(tmp_path)
+    cfg = OmegaConf.merge(OmegaConf.load(CONF / "ycb_real.yaml"), {"root": str(tmp_path)})
+    assert instantiate(cfg).frame_ids() == build_reader(cfg).frame_ids()
+
+
+def test_build_reader_errors(tmp_path):
+    make_ycb_tree(tmp_path)
+    with pytest.raises(ConfigError, match="fractoin"):
+        build_reader({"_target_": "ycb_real", "root": str(tmp_path), "fractoin": 0.2})
+    with pytest.raises(ConfigError, match="not a reader"):
+        build_reader({"_target_": "os.system", "root": "x"})
+    with pytest.raises(ConfigError, match="_target_"):
+        build_reader({"root": "x"})
+    with pytest.raises(ConfigError, match="dataset.root"):
+        build_reader({"_target_": "thor2exp.data.ycb.YCBRealReader"})
+    cfg = OmegaConf.load(CONF / "uwis.yaml")
+    with pytest.raises(ConfigError, match="dataset.root"):  # the mandatory ??? value
+        build_reader(cfg)
+
+
+def test_docstring_examples():
+    import doctest
+
+    from thor2exp.data import frames, viewsets
+
+    for module in (frames, viewsets):
+        result = doctest.testmod(module)
+        assert result.attempted > 0 and result.failed == 0, module.__name__
