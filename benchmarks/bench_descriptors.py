@@ -1,0 +1,190 @@
+"""Frame -> descriptors speed: one typical object, a whole 6-object frame, filters, and persim for comparison.
+
+* ``object``: view normalisation + TOPS + TOPS2 (``align_object`` + ``compute_descriptors`` with a colour network)
+  for a typical object of ~5,000 points (the demo frame's object closest to that size), single thread,
+  target <= 5 ms median; with its parts (VN + final transforms, of which the convex hull; TOPS + TOPS2).
+* ``frame``: ``describe_frame`` on a synthetic 1280 x 720 frame with six boxes / cylinders at 0.8-1.5 m
+  (``thor2exp.geometry.testing.demo_frame``: analytic ray casting, 0.5 mm depth noise, millimetre depth),
+  images -> clouds (filters) -> descriptors (TOPS + TOPS2) -> view facts, single thread, target <= 60 ms;
+  with a per-stage breakdown (the stages timed separately on the same objects), and once more with the
+  approximate view facts ``facts.normal_stride=4`` (KNN normals for every 4th point only).
+* ``persim``: the same slices' diagrams rasterised by persim (``ImageGrid(backend="persim")``) vs the
+  descriptors engineer's table-driven images; reports the speed-up (the images must be equal).
+* ``radius``: the exact radius outlier filter (220 @ 5 cm) vs Open3D's ``remove_radius_outlier`` and vs a
+  cKDTree ball count on the same voxel-down-sampled objects (masks must be equal).
+
+Each median is a wall-clock time; ``cpu_ms`` beside it is this process's CPU time, which is the better
+figure when other jobs share the machine. ``python benchmarks/run.py descriptors [--quick]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # one core (the benchmark process only; the library reads no env)
+
+import statistics
+import tempfile
+import time
+
+import numpy as np
+
+from benchmarks._util import peak_rss_mb, result
+
+
+def _median(fn, repeat: int, warmup: int = 2) -> tuple[float, float]:
+    """(median wall seconds, median process-CPU seconds) of fn() over ``repeat`` calls."""
+    for _ in range(warmup):
+        fn()
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
+
+
+def _palette():
+    from thor2exp.color.testing import small_network
+
+    with tempfile.TemporaryDirectory() as tmp:
+        return small_network(tmp)
+
+
+def run(quick: bool = False) -> list[dict]:
+    import cv2
+    import open3d as o3d
+    from threadpoolctl import threadpool_limits
+
+    cv2.setNumThreads(1)
+    threadpool_limits(1)
+    o3d.utility.set_max_threads(1)  # Open3D's KNN would otherwise use every core (it ignores OMP_NUM_THREADS here)
+
+    from thor2exp.camera import Intrinsics
+    from thor2exp.config import build_params
+    from thor2exp.describe import DescribeParams, canonical_order, describe_frame
+    from thor2exp.descriptors import (
+        ImageGrid,
+        compute_descriptors,
+        persistence_images,
+        slice_cloud,
+        slice_diagrams,
+    )
+    from thor2exp.geometry import align_object, instance_boxes, obb_axes, object_cloud, view_facts
+    from thor2exp.geometry.testing import demo_frame
+
+    rep = 5 if quick else 25
+    rows: list[dict] = []
+    K = Intrinsics.uwis()
+    rgb, depth, labels, _ = demo_frame(0, K, noise_m=0.0005)
+    palette = _palette()
+    params = DescribeParams()
+    boxes = instance_boxes(labels)
+    clouds = {k: canonical_order(object_cloud(rgb, depth, labels, k, K, params.cloud, box=boxes[k]))
+              for k in sorted(boxes)}
+    sizes = {k: len(c) for k, c in clouds.items()}
+
+    # -- one typical object: VN + TOPS + TOPS2 --------------------------------------------------------------
+    k5 = min(sizes, key=lambda k: abs(sizes[k] - 5000))
+    cloud = clouds[k5]
+
+    def one_object():
+        a = align_object(cloud, params.view)
+        return compute_descriptors(a.points, a.colors, palette, params.descriptors, test_time=True)
+
+    wall, cpu = _median(one_object, rep * 2)
+    rows.append(result("object: VN + TOPS + TOPS2", wall * 1e3, "ms", target="<= 5 ms", ok=wall <= 0.005,
+                       cpu_ms=round(cpu * 1e3, 3), points=len(cloud), n_c=int(palette.n_regions)))
+    a5 = align_object(cloud, params.view)
+    for name, fn in (("object: of which VN + final transforms", lambda: align_object(cloud, params.view)),
+                     ("object: of which convex hull (OBB)", lambda: obb_axes(cloud.points)),
+                     ("object: of which TOPS + TOPS2", lambda: compute_descriptors(
+                         a5.points, a5.colors, palette, params.descriptors, test_time=True))):
+        wall, cpu = _median(fn, rep * 2)
+        rows.append(result(name, wall * 1e3, "ms", cpu_ms=round(cpu * 1e3, 3)))
+
+    # -- whole frame --------------------------------------------------------------------------------------
+    def frame():
+        return describe_frame(rgb, depth, labels, K, params, palette=palette)
+
+    res = frame()
+    wall, cpu = _median(frame, rep, warmup=1)
+    rows.append(result("frame: 6 objects 1280x720, images -> TOPS/TOPS2 + view facts", wall * 1e3, "ms",
+                       target="<= 60 ms", ok=wall <= 0.060, cpu_ms=round(cpu * 1e3, 3),
+                       objects=len(res.objects), skipped=len(res.skipped), points=int(sum(sizes.values()))))
+
+    approx = build_params(DescribeParams, {"facts": {"normal_stride": 4}})
+    wall, cpu = _median(lambda: describe_frame(rgb, depth, labels, K, approx, palette=palette), rep, warmup=1)
+    rows.append(result("frame, approximate view facts (facts.normal_stride=4)", wall * 1e3, "ms",
+                       target="<= 60 ms", ok=wall <= 0.060, cpu_ms=round(cpu * 1e3, 3)))
+
+    # per-stage breakdown over the six objects (same work as describe_frame, timed stage by stage)
+    aligned = {k: align_object(c, params.view) for k, c in clouds.items()}
+    descs = {k: compute_descriptors(a.points, a.colors, palette, params.descriptors, True) for k, a in aligned.items()}
+    stages = {
+        "clouds (contour, boundary, back-projection, voxel, radius filter)":
+            lambda: [object_cloud(rgb, depth, labels, k, K, params.cloud, box=boxes[k], validate=False)
+                     for k in boxes],
+        "view normalisation + final transforms": lambda: [align_object(c, params.view) for c in clouds.values()],
+        "TOPS + TOPS2": lambda: [compute_descriptors(a.points, a.colors, palette, params.descriptors, True)
+                                 for a in aligned.values()],
+        "view facts (KNN-30 normals, faces, areas, rules)":
+            lambda: [view_facts(a.flat, descs[k].n_layers, a.need_to_flip, params.facts, a.flip_counts)
+                     for k, a in aligned.items()],
+    }
+    for name, fn in stages.items():
+        wall, cpu = _median(fn, max(3, rep // 2), warmup=1)
+        rows.append(result(f"frame stage: {name}", wall * 1e3, "ms", cpu_ms=round(cpu * 1e3, 3)))
+
+    # -- persim vs table-driven images, on the same slices' diagrams ------------------------------------------------
+    a = aligned[k5]
+    diagrams = slice_diagrams(slice_cloud(a.points, params.descriptors.slices), params.descriptors.diagrams, True)
+    table_g, persim_g = ImageGrid(), ImageGrid(backend="persim")
+    t_table, _ = _median(lambda: persistence_images(diagrams, table_g), rep * 4)
+    t_persim, _ = _median(lambda: persistence_images(diagrams, persim_g), max(3, rep // 5), 1)
+    same = np.allclose(persistence_images(diagrams, table_g), persistence_images(diagrams, persim_g),
+                       rtol=0, atol=1e-12)
+    n_pairs = int(sum(len(dg) for dg in diagrams))
+    rows.append(result("persistence images of one object: persim", t_persim * 1e3, "ms", slices=len(diagrams),
+                       pairs=n_pairs))
+    rows.append(result("persistence images of one object: table-driven", t_table * 1e3, "ms"))
+    rows.append(result("persistence images: speed-up of table over persim", t_persim / t_table, "x",
+                       target="equal images", ok=bool(same)))
+
+    # -- radius outlier filter ------------------------------------------------------------------------------------
+    from scipy.spatial import cKDTree
+
+    from thor2exp.geometry import radius_outlier_mask, voxel_down_sample
+
+    blacks = []
+    for k in sorted(boxes):
+        m = labels == k
+        rr, cc = np.nonzero(m & (depth > 0))
+        pts = K.backproject(rr, cc, depth[rr, cc])
+        blacks.append(voxel_down_sample(pts, 0.003)[0])
+    exact = True
+    for p in blacks:
+        _, ind = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).remove_radius_outlier(220, 0.05)
+        ref = np.zeros(len(p), bool)
+        ref[np.asarray(ind, dtype=np.int64)] = True
+        exact &= bool(np.array_equal(ref, radius_outlier_mask(p, 220, 0.05)))
+    t_mine, _ = _median(lambda: [radius_outlier_mask(p, 220, 0.05) for p in blacks], rep, 1)
+    t_o3d, _ = _median(lambda: [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).remove_radius_outlier(220, 0.05)
+                                for p in blacks], max(3, rep // 5), 1)
+    t_kd, _ = _median(lambda: [cKDTree(p).query_ball_point(p, 0.05, return_length=True, workers=1) for p in blacks],
+                      max(3, rep // 5), 1)
+    n = sum(len(p) for p in blacks)
+    rows.append(result("radius filter (6 objects): this implementation", t_mine * 1e3, "ms", points=n,
+                       target="== Open3D masks", ok=exact))
+    rows.append(result("radius filter (6 objects): Open3D remove_radius_outlier", t_o3d * 1e3, "ms"))
+    rows.append(result("radius filter (6 objects): cKDTree ball counts", t_kd * 1e3, "ms"))
+    rows.append(result("radius filter: speed-up over Open3D", t_o3d / t_mine, "x"))
+    rows.append(result("peak RSS", peak_rss_mb(), "MiB"))
+    try:
+        rows.append(result("load average (1 min) at the end", os.getloadavg()[0], "",
+                           target="other jobs on the machine"))
+    except OSError:
+        pass
+    return rows

@@ -1,0 +1,268 @@
+"""Frame + instance masks + intrinsics -> per-object TOPS / TOPS2 descriptors and view facts (one call).
+
+Test path (spec §6.2-§6.4), each object independently::
+
+    from thor2exp.describe import DescribeParams, describe_frame
+    res = describe_frame(rgb, depth_m, labels, Intrinsics.uwis(), DescribeParams(), palette=net)
+    for d in res.objects:   d.instance_id, d.images (7, 32, 32), d.embeddings (7, n_c, 31), d.view.model_sets
+    for k, skip in res.skipped:   skip.reason   # typed ObjectSkip, count them with SkipCounter
+
+Training path (spec §2.3 proposal, §3.1, §4.1): ``describe_synthetic_view(rgb, depth_m, intrinsics, params)``
+-> one :class:`ObjectDescriptor` per flip augmentation. Users with their own clouds call :func:`describe_cloud`.
+
+Depth is metres (float; NaN or 0 invalid); readers convert millimetres. See ``docs/descriptors.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from .camera import Intrinsics
+from .descriptors import DescriptorParams, compute_descriptors
+from .errors import ConfigError, EmptyMask, ObjectSkip
+from .geometry import (
+    CloudParams,
+    FactsParams,
+    ObjectCloud,
+    SyntheticParams,
+    ViewFacts,
+    ViewParams,
+    align_object,
+    align_synthetic,
+    instance_boxes,
+    object_cloud,
+    synthetic_points,
+    view_facts,
+)
+from .geometry._checks import FrameInputError, check_frame
+
+__all__ = [
+    "DescribeParams",
+    "ObjectDescriptor",
+    "FrameResult",
+    "describe_frame",
+    "describe_cloud",
+    "describe_synthetic_view",
+    "canonical_order",
+]
+
+
+@dataclass(frozen=True)
+class DescribeParams:
+    """Every parameter from a frame to descriptors (config group ``descriptor``; keys = these field names).
+
+    * ``cloud``: object-cloud construction and filters (:class:`~thor2exp.geometry.CloudParams`, §6.2).
+    * ``view``: view normalisation, σ_s, tilt (:class:`~thor2exp.geometry.ViewParams`, §3.2, §6.3).
+    * ``synthetic``: the training-view path (:class:`~thor2exp.geometry.SyntheticParams`, §2-§4.1).
+    * ``facts``: faces / areas / model sets / layer (:class:`~thor2exp.geometry.FactsParams`, §6.4).
+    * ``descriptors``: slicing, diagrams, images, TOPS2 (:class:`~thor2exp.descriptors.DescriptorParams`);
+      its ``max_layers`` (THOR 7) fixes the padded size of every :class:`ObjectDescriptor` and the layer clamp.
+    * ``compute_facts``: compute :class:`~thor2exp.geometry.ViewFacts` at test time (needs the KNN normals).
+    """
+
+    cloud: CloudParams = field(default_factory=CloudParams)
+    view: ViewParams = field(default_factory=ViewParams)
+    synthetic: SyntheticParams = field(default_factory=SyntheticParams)
+    facts: FactsParams = field(default_factory=FactsParams)
+    descriptors: DescriptorParams = field(default_factory=DescriptorParams)
+    compute_facts: bool = True
+
+    def __post_init__(self) -> None:
+        for name, cls in (("cloud", CloudParams), ("view", ViewParams), ("synthetic", SyntheticParams),
+                          ("facts", FactsParams), ("descriptors", DescriptorParams)):
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"descriptor.{name} must be a {cls.__name__}, "
+                                  f"got {type(getattr(self, name)).__name__}")
+        if self.descriptors.max_layers is None:
+            raise ConfigError("descriptor.descriptors.max_layers must be an integer here (THOR: 7): every "
+                              "ObjectDescriptor is padded to that many layers.")
+        if not isinstance(self.compute_facts, bool):
+            raise ConfigError("descriptor.compute_facts must be true or false.")
+
+    @property
+    def max_layers(self) -> int:
+        return int(self.descriptors.max_layers)
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectDescriptor:
+    """TOPS / TOPS2 of one object view.
+
+    Attributes
+    ----------
+    instance_id:
+        Label value k of the instance (0 for a synthetic view or a user cloud without one).
+    images:
+        (max_layers, 32, 32) float64 persistence images (birth-major), layers beyond ``n_layers`` = ones (§4.5).
+    embeddings:
+        (max_layers, n_c, n_s_max) float64 colour embeddings E^i, zero beyond ``n_layers`` (A14); ``None`` without a
+        colour network.
+    n_layers:
+        The object's true slice count (may exceed max_layers; only the first max_layers are stored).
+    need_to_flip:
+        The test-time occlusion flip (§6.3 step 11); False on the training path.
+    view:
+        :class:`~thor2exp.geometry.ViewFacts` at test time (None when ``compute_facts`` is off, and on the
+        training path).
+    augmentation:
+        Training flip augmentation 0..3 (§4.1 step 3); None at test time.
+    """
+
+    instance_id: int
+    images: np.ndarray
+    embeddings: np.ndarray | None
+    n_layers: int
+    need_to_flip: bool
+    view: ViewFacts | None
+    augmentation: int | None = None
+
+    def tops(self, n_layers: int | None = None) -> np.ndarray:
+        """TOPS_L vector (1024·L,) float64 of the first L stored layers (L = max_layers by default)."""
+        L = len(self.images) if n_layers is None else int(n_layers)
+        if not 1 <= L <= len(self.images):
+            raise ValueError(f"n_layers must be in 1..{len(self.images)}, got {L}")
+        return self.images[:L].reshape(-1).copy()
+
+    def tops2(self, n_layers: int | None = None) -> np.ndarray:
+        """TOPS2_L vector: PI_0, E_0, PI_1, E_1, ... (A13), (L·(1024 + n_c·n_s_max),) float64."""
+        if self.embeddings is None:
+            raise ValueError("no colour embeddings: describe with a palette (colour network) to get TOPS2")
+        L = len(self.images) if n_layers is None else int(n_layers)
+        if not 1 <= L <= len(self.images):
+            raise ValueError(f"n_layers must be in 1..{len(self.images)}, got {L}")
+        parts = [np.concatenate([self.images[i].ravel(), self.embeddings[i].ravel()]) for i in range(L)]
+        return np.concatenate(parts)
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """Everything :func:`describe_frame` produced: described objects and typed skips ``(instance_id, skip)``."""
+
+    objects: list[ObjectDescriptor]
+    skipped: list[tuple[int, ObjectSkip]]
+
+
+def _pad(images: np.ndarray, embeddings: np.ndarray | None, max_layers: int) -> tuple[np.ndarray, np.ndarray | None]:
+    n = min(len(images), max_layers)
+    img = np.ones((max_layers,) + images.shape[1:], dtype=np.float64)
+    img[:n] = images[:n]
+    emb = None
+    if embeddings is not None:
+        emb = np.zeros((max_layers,) + embeddings.shape[1:], dtype=np.float64)
+        emb[:n] = embeddings[:n]
+    img.setflags(write=False)
+    if emb is not None:
+        emb.setflags(write=False)
+    return img, emb
+
+
+def canonical_order(cloud: ObjectCloud) -> ObjectCloud:
+    """The same cloud with rows sorted lexicographically by (x, y, z, boundary, r, g, b).
+
+    Every downstream step is a function of the point SET, but float sums (centroids, covariances) depend on the
+    row order at the ulp level; sorting first makes :func:`describe_cloud` exactly point-order invariant.
+    """
+    p, c, b = cloud.points, cloud.colors, cloud.boundary
+    order = np.argsort(p[:, 0], kind="stable")
+    if len(order) > 1 and (np.diff(p[order, 0]) == 0).any():  # equal x somewhere: sort by (x, y, z)
+        order = np.lexsort((p[:, 2], p[:, 1], p[:, 0]))
+        if (np.diff(p[order], axis=0) == 0).all(axis=1).any():  # duplicate points: break ties fully
+            order = np.lexsort((c[:, 2], c[:, 1], c[:, 0], b, p[:, 2], p[:, 1], p[:, 0]))
+    if np.array_equal(order, np.arange(len(order))):
+        return cloud
+    return ObjectCloud(p[order], c[order], b[order], cloud.instance_id)
+
+
+def describe_cloud(cloud: ObjectCloud, params: DescribeParams = DescribeParams(), palette: Any = None
+                   ) -> ObjectDescriptor:
+    """Descriptors and view facts of one metric camera-frame object cloud (test path, spec §6.3-§6.4).
+
+    ``cloud`` is used as it is (no voxel / radius filtering: :func:`~thor2exp.geometry.object_cloud` or
+    :func:`~thor2exp.geometry.filter_object_points` do that). ``palette``: a colour network (``phi``, ``set_ids``,
+    ``set_phi``, ``delta``) for TOPS2, or None. Raises an ``ObjectSkip`` subclass for degenerate objects.
+    """
+    if not isinstance(cloud, ObjectCloud):
+        raise FrameInputError(f"describe_cloud needs an ObjectCloud, got {type(cloud).__name__}")
+    cloud = canonical_order(cloud)
+    aligned = align_object(cloud, params.view)
+    d = compute_descriptors(aligned.points, aligned.colors if palette is not None else None, palette,
+                            params.descriptors, test_time=True)
+    facts = None
+    if params.compute_facts:
+        facts = view_facts(aligned.flat, d.n_layers, aligned.need_to_flip, params.facts, aligned.flip_counts,
+                           max_layers=params.max_layers)
+    images, emb = _pad(d.images, d.embeddings, params.max_layers)
+    return ObjectDescriptor(instance_id=cloud.instance_id, images=images, embeddings=emb, n_layers=int(d.n_layers),
+                            need_to_flip=bool(aligned.need_to_flip), view=facts)
+
+
+def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
+                   params: DescribeParams = DescribeParams(), palette: Any = None,
+                   instance_ids: Iterable[int] | None = None) -> FrameResult:
+    """Describe every instance of a labelled RGB-D frame independently (spec §6.2-§6.4).
+
+    Parameters
+    ----------
+    rgb:
+        (H, W, 3) uint8 sRGB.
+    depth_m:
+        (H, W) float metres aligned to ``rgb``; NaN or 0 = invalid.
+    labels:
+        (H, W) integer instance ids, 0 = background.
+    intrinsics:
+        :class:`~thor2exp.camera.Intrinsics` of the image (size must match).
+    params:
+        :class:`DescribeParams`.
+    palette:
+        Colour network for TOPS2 (None: TOPS only, ``embeddings`` None).
+    instance_ids:
+        The ids to describe (default: every id > 0 present, ascending). An id absent from ``labels`` is
+        reported as an ``EmptyMask`` skip.
+
+    Returns
+    -------
+    :class:`FrameResult`: ``objects`` in id order, ``skipped`` = [(id, ObjectSkip)] (EmptyMask, NoValidDepth,
+    TooFewPoints, DegenerateGeometry, RasterOverflow, ExtentOverflow, EmptyDiagram).
+    """
+    rgb, depth_m, labels = check_frame(rgb, depth_m, labels, intrinsics)
+    boxes = instance_boxes(labels)
+    if instance_ids is None:
+        ids: Sequence[int] = sorted(boxes)
+    else:
+        ids = [int(k) for k in instance_ids]
+        bad = [k for k in ids if k <= 0]
+        if bad:
+            raise FrameInputError(f"instance_ids must be label values > 0 (0 is background), got {bad}")
+    objects: list[ObjectDescriptor] = []
+    skipped: list[tuple[int, ObjectSkip]] = []
+    for k in ids:
+        try:
+            if k not in boxes:
+                raise EmptyMask(f"instance {k} has no pixel in the label image", instance_id=k)
+            cloud = object_cloud(rgb, depth_m, labels, k, intrinsics, params.cloud, box=boxes[k], validate=False)
+            objects.append(describe_cloud(cloud, params, palette))
+        except ObjectSkip as e:
+            skipped.append((k, e))
+    return FrameResult(objects=objects, skipped=skipped)
+
+
+def describe_synthetic_view(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics | None,
+                            params: DescribeParams = DescribeParams(), palette: Any = None) -> list[ObjectDescriptor]:
+    """One synthetic training view -> one :class:`ObjectDescriptor` per flip augmentation (spec §3.1, §4.1).
+
+    ``rgb`` (H, W, 3) uint8; ``depth_m`` (H, W) float metres, 0 / NaN = background (or the raw depth buffer
+    with ``params.synthetic.backprojection="authors"``). No outlier removal, no persistence filter, no view
+    facts. ``instance_id`` = 0 and ``augmentation`` = 0..3 on the results.
+    """
+    pts, cols = synthetic_points(rgb, depth_m, intrinsics, params.synthetic, params.view.scale)
+    out = []
+    for a in align_synthetic(pts, cols, params.view, params.synthetic):
+        d = compute_descriptors(a.points, a.colors if palette is not None else None, palette, params.descriptors,
+                                test_time=False)
+        images, emb = _pad(d.images, d.embeddings, params.max_layers)
+        out.append(ObjectDescriptor(instance_id=0, images=images, embeddings=emb, n_layers=int(d.n_layers),
+                                    need_to_flip=False, view=None, augmentation=a.augmentation))
+    return out

@@ -1,0 +1,216 @@
+"""View facts (§6.4): truth tables of cmp3 / chooseModel / selectLayerForPred, normals vs Open3D, faces, areas."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from thor2exp.errors import ConfigError
+from thor2exp.geometry import (
+    FactsParams,
+    ViewFacts,
+    choose_model,
+    cmp2,
+    cmp3,
+    estimate_normals,
+    face_flow,
+    face_labels,
+    select_layer,
+    view_facts,
+)
+from thor2exp.geometry.testing import box_surface
+
+o3d = pytest.importorskip("open3d")
+
+
+def test_cmp2():
+    assert cmp2(1.0, 0.8) == 0 and cmp2(0.8, 1.0) == 0  # exactly 20 %: similar (<=)
+    assert cmp2(1.0, 0.79) == 1 and cmp2(0.79, 1.0) == 2
+    assert cmp2(0.0, 0.0) == 0
+
+
+# (a1, a2, a3) -> code, covering every branch of spec §6.4 step 20 that can be reached
+CMP3_TABLE = [
+    ((1.0, 1.0, 1.0), 0),       # all similar
+    ((1.0, 1.0, 2.0), 12),      # a1 ~ a2, a3 greater (t == 2, h == 1)
+    ((1.0, 1.0, 0.5), 11),      # a1 ~ a2, a3 smaller (t == 1, h == 2)
+    ((1.0, 0.85, 0.75), 11),    # o == 0, t == 0, h != 0: a3 < min(a1, a2) -> 11
+    ((0.85, 1.0, 0.75), 11),    # o == 0, t == 1, h == 0 -> fallback, a3 smallest -> 11
+    ((1.0, 0.85, 1.1), 12),     # o == 0, t == 2, h == 0 -> fallback, a3 not smallest -> 12
+    ((0.5, 1.0, 1.0), 21),      # a2 ~ a3, a1 smaller
+    ((2.0, 1.0, 1.0), 22),      # a2 ~ a3, a1 greater
+    ((1.0, 0.75, 0.85), 22),    # o == 1, t == 0, h == 0 -> fallback, a1 not smallest -> 22
+    ((0.75, 1.0, 0.85), 21),    # o == 2, t == 0, h == 0 -> fallback, a1 smallest -> 21
+    ((1.0, 0.5, 1.0), 31),      # a1 ~ a3, a2 smaller
+    ((1.0, 2.0, 1.0), 32),      # a1 ~ a3, a2 greater
+    ((1.0, 2.0, 4.0), 4),       # all different
+    ((4.0, 1.0, 2.0), 4),
+]
+
+
+@pytest.mark.parametrize("areas,code", CMP3_TABLE)
+def test_cmp3_truth_table(areas, code):
+    assert cmp3(*areas) == code
+
+
+def test_cmp3_every_code_covered():
+    assert {c for _, c in CMP3_TABLE} == {0, 11, 12, 21, 22, 31, 32, 4}
+
+
+@pytest.mark.parametrize("code,sets", [(0, ("front",)), (11, ("front", "side")), (31, ("front", "side")),
+                                       (12, ("side", "top")), (32, ("side", "top")), (21, ("top",)),
+                                       (22, ("front",))])
+def test_choose_model_table(code, sets):
+    assert choose_model(code, (1.0, 1.0, 1.0)) == sets
+
+
+def test_choose_model_code4_and_flow_rule():
+    assert choose_model(4, (4.0, 1.0, 2.0)) == ("front", "side")   # a1 the largest
+    assert choose_model(4, (1.0, 4.0, 2.0)) == ("side", "top")     # a1 the smallest
+    assert choose_model(4, (2.0, 4.0, 1.0), (0.1, 0.5, 0.3)) == ("side", "top")   # camera face: min flow
+    assert choose_model(4, (2.0, 4.0, 1.0), (0.6, 0.5, 0.3)) == ("front", "side")
+    assert choose_model(4, (2.0, 4.0, 1.0), (9999.0, 9999.0, 9999.0)) == ("side", "top")
+    # Python min semantics as in THOR: a NaN camera-face flow never equals the min
+    assert choose_model(4, (2.0, 4.0, 1.0), (float("nan"), 1.0, 2.0)) == ("front", "side")
+    assert choose_model(4, (2.0, 4.0, 1.0), (1.0, float("nan"), 2.0)) == ("side", "top")
+    with pytest.raises(ValueError):
+        choose_model(4, (2.0, 4.0, 1.0))
+    with pytest.raises(ValueError):
+        choose_model(14, (1.0, 1.0, 1.0))
+
+
+def test_select_layer():
+    assert select_layer(4, True) == 3       # occluded at the low-x end: the reduced model
+    assert select_layer(4, False) == 6      # otherwise the 7-layer model
+    assert select_layer(9, True) == 6       # clamp (THOR would crash)
+    assert select_layer(0, True) == 0
+    assert select_layer(3, False, occluded_any_end=True, rule="symmetric") == 2
+    assert select_layer(3, True, occluded_any_end=False, rule="symmetric") == 6
+    assert select_layer(5, True, max_layers=4) == 3
+
+
+def test_face_labels_ties_to_lower_id():
+    n = np.array([[1, 0, 0], [0, -1, 0], [0.6, 0.6, 0], [-0.6, 0, -0.6], [0, 0, 1.0]])
+    np.testing.assert_array_equal(face_labels(n), [0, 4, 0, 3, 2])
+
+
+def test_normals_match_open3d(rng):
+    # A generic curved patch + a tilted plane (no KNN distance ties), markers appended as in flatT.
+    u, v = rng.uniform(-1, 1, (2, 1500))
+    patch = np.c_[u, v, 0.3 * np.sin(2 * u) * np.cos(v)]
+    plane = np.c_[rng.uniform(-1, 1, (500, 2)), np.zeros(500)] @ np.array([[1, 0, 0.3], [0, 1, 0.2], [0, 0, 1]]).T
+    rows = np.vstack([patch, plane + [0, 0, 2.0], [[0, 0, -4.1], [0, 0, -4.0]]])
+    cam = rows[-1]
+    mine = estimate_normals(rows, 30, cam)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rows))
+    pc.estimate_normals()
+    pc.orient_normals_towards_camera_location(cam)
+    ref = np.asarray(pc.normals)
+    cos = np.abs(np.sum(mine * ref, axis=1))
+    assert np.all(cos > 1 - 1e-9)
+    # orientation: same sign wherever the normal is not perpendicular to the camera direction
+    facing = np.abs(np.sum(ref * (cam - rows), axis=1)) > 1e-6
+    assert np.all(np.sum(mine * ref, axis=1)[facing] > 0)
+
+
+def test_normals_degenerate_neighbourhoods():
+    line = np.c_[np.linspace(0, 1, 40), np.zeros(40), np.zeros(40)]
+    n = estimate_normals(line, 30)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0)
+    np.testing.assert_allclose(n[:, 0], 0.0, atol=1e-9)  # any direction perpendicular to the line
+    same = np.zeros((10, 3))
+    np.testing.assert_allclose(estimate_normals(same, 30), np.tile([0, 0, 1.0], (10, 1)))
+
+
+def _flat_box(extent, cam2, cam1, step=0.02):
+    pts = box_surface(extent, step)
+    return np.vstack([pts, cam1, cam2])
+
+
+def test_view_facts_camera_below_code4_front_side():
+    ext = (0.6, 0.3, 0.1)
+    flat = _flat_box(ext, cam2=(0.3, 0.15, -5.0), cam1=(0.3, 0.15, -5.1))  # looking up: sees the -z face
+    f = view_facts(flat, n_layers=5, need_to_flip=False)
+    assert f.selected_face == 5 and f.kept_faces[0] == 5
+    assert sorted(k % 3 for k in f.kept_faces) == [0, 1, 2]
+    np.testing.assert_allclose(f.extent, ext, atol=1e-12)
+    np.testing.assert_allclose(f.face_areas, (0.18, 0.03, 0.06), atol=1e-12)
+    assert f.return_code == 4 and f.model_sets == ("front", "side") and f.flows is None
+    assert f.layer == 6 and sum(f.face_counts) == len(flat) - 2
+
+
+def test_view_facts_flow_rule_and_compat_modes():
+    ext = (0.6, 0.3, 0.1)
+    flat = _flat_box(ext, cam2=(0.3, -5.0, 0.05), cam1=(0.3, -5.1, 0.05), step=0.03)  # sees -y: a1 = middle area
+    f = view_facts(flat, n_layers=4, need_to_flip=True)
+    assert f.selected_face == 4
+    np.testing.assert_allclose(f.face_areas, (0.06, 0.03, 0.18), atol=1e-12)
+    assert f.return_code == 4 and f.flows is not None and len(f.flows) == 3
+    assert f.model_sets == choose_model(4, f.face_areas, f.flows)
+    assert f.layer == 3 and f.need_to_flip
+    g = view_facts(flat, 4, True, FactsParams(flow_compat=False))
+    assert all(math.isfinite(x) for x in g.flows)
+    assert g.model_sets == choose_model(4, g.face_areas, g.flows)
+    assert ViewFacts.from_dict(g.to_dict()) == g
+
+
+def test_face_flow_values():
+    assert face_flow(np.zeros((0, 3)), 0) == 9999.0
+    rng = np.random.default_rng(3)
+    u, v = np.meshgrid(np.arange(0, 0.3, 0.01), np.arange(0, 0.2, 0.01))
+    bumpy = np.c_[0.02 * np.sin(20 * u.ravel()) + rng.normal(0, 1e-3, u.size), u.ravel(), v.ravel()]
+    a = face_flow(bumpy, 0, compat=True)
+    b = face_flow(bumpy, 0, compat=True)
+    assert a == b or (math.isnan(a) and math.isnan(b))  # deterministic
+    fixed = face_flow(bumpy, 0, compat=False)
+    assert math.isfinite(fixed) and fixed >= 0
+
+
+def test_facts_params_validation():
+    with pytest.raises(ConfigError):
+        FactsParams(knn=2)
+    with pytest.raises(ConfigError):
+        FactsParams(area_tolerance=1.5)
+    with pytest.raises(ConfigError):
+        FactsParams(layer_rule="both")
+
+
+def test_normals_backends_and_marker_rows_agree(rng):
+    obj = np.c_[rng.uniform(0, 0.3, (800, 2)), 0.01 * rng.normal(size=800)]
+    for extra in (np.array([[0.15, 0.15, -2.0], [0.15, 0.15, -1.9]]),   # far markers (the usual case)
+                  np.array([[0.1, 0.1, 0.005], [0.2, 0.2, -0.004]])):  # markers inside the cloud
+        rows = np.vstack([obj, extra])
+        cam = rows[-1]
+        full = estimate_normals(rows, 30, cam, "scipy")[:800]   # every row searched, every row queried
+        for backend in ("scipy", "open3d"):
+            part = estimate_normals(rows, 30, cam, backend, n_query=800)
+            np.testing.assert_allclose(part, full, atol=1e-9)
+
+
+def test_iqr_equals_scipy(rng):
+    from scipy.stats import iqr
+
+    from thor2exp.geometry.facts import _iqr
+
+    for x in (rng.normal(size=11), rng.normal(size=4), np.array([1.0, np.inf, 2.0, 3.0]), np.array([1.0, np.nan]),
+              np.array([5.0])):
+        with np.errstate(invalid="ignore"):
+            ref = float(iqr(x))
+        got = _iqr(x)
+        assert (math.isnan(ref) and math.isnan(got)) or ref == got
+
+
+def test_normal_stride_is_a_close_approximation():
+    flat = _flat_box((0.6, 0.3, 0.1), cam2=(0.25, 0.1, -5.0), cam1=(0.25, 0.1, -5.1), step=0.01)
+    obj = flat[:-2]
+    hidden = (np.isclose(obj[:, 0], 0.6) & (obj[:, 2] > 0.04)) | (np.isclose(obj[:, 1], 0.3) & (obj[:, 2] > 0.05))
+    flat = np.vstack([obj[~hidden], flat[-2:]])  # partly hidden +x and +y faces: clear count differences
+    exact = view_facts(flat, 5, False)
+    approx = view_facts(flat, 5, False, FactsParams(normal_stride=3))
+    assert approx.return_code == exact.return_code and approx.model_sets == exact.model_sets
+    assert approx.kept_faces == exact.kept_faces
+    assert abs(sum(approx.face_counts) * 3 - sum(exact.face_counts)) <= 3
+    with pytest.raises(ConfigError):
+        FactsParams(normal_stride=0)
