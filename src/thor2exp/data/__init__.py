@@ -16,3 +16,22 @@ from .viewsets import TRAINING_FLIPS, VIEW_SET_NAMES, ViewSet, in_view_set, samp
 from .ycb import YCB_TO_UWIS_ALIASES, YCBRealReader, select_fraction
 # --- end readers ----------------------------------------------------------------------------------------------
 
+# --- descriptor cache, training library, DataModules (area `cache`) -------------------------------------------
+from .cache import (CacheEntry, CacheStage, CacheWarning, ChunkedArray, KeyInputs, PrepareReport, UnitResult,
+                    open_entry, parse_shard, prepare)
+from .library import SplitParams, layer_features, library_rows, split_library
+from .stages import FrameDescriptorStage, SyntheticDescriptorStage
+
+_LAZY_DATAMODULES = ("SyntheticLibraryDataModule", "EvalDataModule", "EvalRecord", "ExcludedObject",
+                     "make_dataloader")
+
+
+def __getattr__(name: str):
+    # The DataModules import Lightning (seconds): load them on first use, so that cache worker processes and
+    # the readers stay light.
+    if name in _LAZY_DATAMODULES:
+        from . import datamodules
+
+        return getattr(datamodules, name)
+    raise AttributeError(f"module 'thor2exp.data' has no attribute {name!r}")
+# --- end cache ------------------------------------------------------------------------------------------------

@@ -1,0 +1,128 @@
+"""The ``thor2-prepare`` app: pre-compute (cache) the descriptors of a dataset.
+
+``thor2exp.cli.prepare`` (Hydra, ``config_name="prepare_app"``) calls :func:`run_prepare`; tests call it
+in-process with a composed config. The config (``conf/prepare_app.yaml``) composes ``dataset``,
+``descriptor``, ``colornet`` and ``hydra``, plus:
+
+* ``cache_dir``: the descriptor cache folder (the colour network is cached in ``<cache_dir>/colornet``);
+* ``workers``: worker processes (never part of the key); ``shard``: ``"i/n"`` or null;
+* ``strict``: corrupt inputs raise instead of being counted (overrides ``dataset.strict``);
+* ``colornet: null`` (or ``~colornet`` on the command line) computes TOPS only;
+* ``verify``: how existing units are checked (``checksum`` | ``full`` | ``size`` | ``exists``);
+* ``assemble_only``: compute nothing, only mark the entry complete when every shard has finished;
+* ``progress``: show a progress bar;
+* ``frames_per_unit``: frame datasets: frames per work unit (a longer video is split; null = one per video).
+
+Example::
+
+    thor2-prepare dataset=synthetic dataset.root=data/views cache_dir=outputs/cache workers=2
+    thor2-prepare dataset=uwis dataset.root=/data/uwis shard=0/8 workers=2     # one task of an array job
+    thor2-prepare dataset=uwis dataset.root=/data/uwis assemble_only=true     # after all shards
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+from ..config import _to_plain
+from ..errors import ConfigError, require_keys
+from ..runinfo import atomic_write_text, write_run_info
+
+__all__ = ["run_prepare", "stage_from_config"]
+
+_APP_KEYS = ("dataset", "descriptor", "colornet", "cache_dir", "workers", "shard", "strict", "verify",
+             "assemble_only", "progress", "frames_per_unit", "hydra")
+_SYNTHETIC_TARGETS = ("synthetic", "thor2exp.data.synthetic.SyntheticLibrary")
+
+
+def stage_from_config(dataset: Mapping[str, Any], descriptor: Mapping[str, Any] | None,
+                      colornet: Mapping[str, Any] | None, cache_dir: str | Path, strict: bool = False,
+                      frames_per_unit: int | None = 64):
+    """The cache stage for a dataset config: the synthetic view library -> ``SyntheticDescriptorStage``
+    (all views, every flip), any frame dataset -> ``FrameDescriptorStage``."""
+    from .datamodules import colornet_dir, colornet_params, describe_params
+    from .stages import FrameDescriptorStage, SyntheticDescriptorStage
+
+    dataset = dict(_to_plain(dataset) or {})
+    if "_target_" not in dataset:
+        raise ConfigError("dataset: missing `_target_`; pick a dataset config, e.g. dataset=synthetic or dataset=uwis")
+    if dataset.get("root") in (None, "", "???"):
+        raise ConfigError("dataset.root: set the path of the dataset, e.g. dataset.root=/data/uwis")
+    describe = describe_params(descriptor)
+    net = colornet_params(colornet)
+    if dataset["_target_"] in _SYNTHETIC_TARGETS:
+        extra = sorted(set(dataset) - {"_target_", "root", "require_complete", "check_files"})
+        if extra:
+            raise ConfigError(f"dataset (synthetic): unknown key(s) {extra}; allowed: root, require_complete, "
+                              f"check_files")
+        return SyntheticDescriptorStage(dataset["root"], describe, net, colornet_dir(cache_dir), strict=strict,
+                                        require_complete=bool(dataset.get("require_complete", True)))
+    return FrameDescriptorStage(dataset, describe, net, colornet_dir(cache_dir), strict=strict,
+                                frames_per_unit=frames_per_unit)
+
+
+def run_prepare(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
+    """Compute the descriptor cache entry of ``cfg.dataset``; print a summary; write ``run_info.json``.
+
+    Returns the summary (also written to ``<run_dir>/prepare_summary.json``): the entries prepared (the
+    colour network and the descriptor entry), descriptors, skipped objects by reason, seconds.
+    """
+    from .datamodules import prepare_stage
+
+    t0 = time.perf_counter()
+    c = dict(_to_plain(cfg) or {})
+    require_keys(c, _APP_KEYS, "prepare_app")
+    for key in ("dataset", "cache_dir"):
+        if c.get(key) in (None, "", "???"):
+            raise ConfigError(f"prepare_app.{key}: required (e.g. {key}=...)")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    workers = c.get("workers", 1)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"prepare_app.workers={workers!r}: must be an integer >= 1")
+    stage = stage_from_config(c["dataset"], c.get("descriptor"), c.get("colornet"), c["cache_dir"],
+                              strict=bool(c.get("strict", False)), frames_per_unit=c.get("frames_per_unit", 64))
+    report = prepare_stage(stage, c["cache_dir"], workers=workers, shard=c.get("shard"),
+                           progress=bool(c.get("progress", True)), verify=str(c.get("verify", "checksum")),
+                           compute=not bool(c.get("assemble_only", False)))
+    entries = [{"stage": report.stage, "key": report.key, "path": str(report.path), "complete": report.complete}]
+    if getattr(stage, "colornet", None) is not None:
+        from ..color.network import params_key
+
+        key = params_key(stage.colornet)
+        entries.insert(0, {"stage": "colornet", "key": key, "path": str(Path(stage.colornet_dir) / key),
+                           "complete": True})
+    summary = {
+        "entries": entries,
+        "descriptors": report.n_records,
+        "skipped": report.skips.total,
+        "skipped_by_reason": dict(sorted(report.skips.by_reason.items())),
+        "units": {"total": report.units_total, "computed": report.units_computed, "reused": report.units_reused,
+                  "rebuilt": report.units_rebuilt, "missing": report.units_missing},
+        "complete": report.complete,
+        "shard": list(report.shard) if report.shard else None,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    print(_format_summary(summary), flush=True)
+    atomic_write_text(run_dir / "prepare_summary.json", json.dumps(summary, indent=2, sort_keys=True))
+    write_run_info(run_dir, c, extra={"prepare": report.to_dict()})
+    return summary
+
+
+def _format_summary(s: Mapping[str, Any]) -> str:
+    rows: list[tuple[str, str]] = []
+    for e in s["entries"]:
+        state = "complete" if e["complete"] else "INCOMPLETE (other shards pending)"
+        rows.append(("entry", f"{e['stage']}/{e['key']}  {state}"))
+        rows.append(("", e["path"]))
+    u = s["units"]
+    rows.append(("units", f"{u['total']} (computed {u['computed']}, reused {u['reused']}, rebuilt {u['rebuilt']}, "
+                          f"missing {u['missing']})"))
+    rows.append(("descriptors", str(s["descriptors"])))
+    reasons = ", ".join(f"{r}={n}" for r, n in s["skipped_by_reason"].items()) or "none"
+    rows.append(("skipped", f"{s['skipped']} ({reasons})"))
+    rows.append(("seconds", f"{s['seconds']:.1f}"))
+    return "thor2-prepare summary\n" + "\n".join(f"  {k:<12} {v}" for k, v in rows)
