@@ -132,7 +132,7 @@ def _flat_box(extent, cam2, cam1, step=0.02):
 def test_view_facts_camera_below_code4_front_side():
     ext = (0.6, 0.3, 0.1)
     flat = _flat_box(ext, cam2=(0.3, 0.15, -5.0), cam1=(0.3, 0.15, -5.1))  # looking up: sees the -z face
-    f = view_facts(flat, n_layers=5, need_to_flip=False)
+    f = view_facts(flat, n_layers=5, need_to_flip=False, params=FactsParams(face_labels="always"))
     assert f.selected_face == 5 and f.kept_faces[0] == 5
     assert sorted(k % 3 for k in f.kept_faces) == [0, 1, 2]
     np.testing.assert_allclose(f.extent, ext, atol=1e-12)
@@ -207,10 +207,37 @@ def test_normal_stride_is_a_close_approximation():
     obj = flat[:-2]
     hidden = (np.isclose(obj[:, 0], 0.6) & (obj[:, 2] > 0.04)) | (np.isclose(obj[:, 1], 0.3) & (obj[:, 2] > 0.05))
     flat = np.vstack([obj[~hidden], flat[-2:]])  # partly hidden +x and +y faces: clear count differences
-    exact = view_facts(flat, 5, False)
-    approx = view_facts(flat, 5, False, FactsParams(normal_stride=3))
+    exact = view_facts(flat, 5, False, FactsParams(face_labels="always"))
+    approx = view_facts(flat, 5, False, FactsParams(normal_stride=3, face_labels="always"))
     assert approx.return_code == exact.return_code and approx.model_sets == exact.model_sets
     assert approx.kept_faces == exact.kept_faces
     assert abs(sum(approx.face_counts) * 3 - sum(exact.face_counts)) <= 3
     with pytest.raises(ConfigError):
         FactsParams(normal_stride=0)
+
+
+def test_lazy_face_labels_give_the_same_decision(rng):
+    """face_labels="needed" skips the normals unless the flow rule runs; the decision must not change."""
+    from thor2exp.geometry.facts import needs_flow
+
+    seen_flow = seen_lazy = 0
+    for _ in range(40):
+        ext = tuple(float(v) for v in np.sort(rng.uniform(0.05, 0.7, 3))[::-1])
+        flat = _flat_box(ext, cam2=tuple(rng.uniform(-1, 1, 3) * 4), cam1=(0.0, 0.0, 0.0), step=0.05)
+        flat[-2] = flat[-1] + rng.normal(size=3) * 0.1
+        lazy = view_facts(flat, 4, bool(rng.integers(2)), FactsParams())
+        full = view_facts(flat, 4, lazy.need_to_flip, FactsParams(face_labels="always"))
+        assert (lazy.return_code, lazy.model_sets, lazy.face_areas, lazy.layer, lazy.selected_face) == \
+            (full.return_code, full.model_sets, full.face_areas, full.layer, full.selected_face)
+        if needs_flow(lazy.return_code, lazy.face_areas):
+            seen_flow += 1
+            assert lazy.kept_faces == full.kept_faces and lazy.face_counts == full.face_counts
+            assert lazy.flows is not None
+        else:
+            seen_lazy += 1
+            assert lazy.kept_faces is None and lazy.face_counts is None
+            assert tuple(k % 3 for k in full.kept_faces) == (full.selected_face % 3,) + tuple(
+                a for a in range(3) if a != full.selected_face % 3)
+    assert seen_lazy > 0 and seen_flow > 0
+    with pytest.raises(ConfigError, match="face_labels"):
+        FactsParams(face_labels="sometimes")

@@ -38,6 +38,7 @@ facts:                      # §6.4 view facts
   flow_radius: 0.05         # curvature neighbourhood of the flow rule (scaled units)
   flow_compat: true         # THOR's flow exactly (unsorted eig etc.)
   layer_rule: code          # code | symmetric (A21)
+  face_labels: needed       # needed: normals only when the flow rule runs (same decision) | always (THOR, diagnostics)
 descriptors:                # thor2exp.descriptors.DescriptorParams (§4.2-§4.5, §8)
   slices:
     xy_decimals: 2

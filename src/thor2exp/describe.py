@@ -201,7 +201,7 @@ def describe_cloud(cloud: ObjectCloud, params: DescribeParams = DescribeParams()
 
 def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
                    params: DescribeParams = DescribeParams(), palette: Any = None,
-                   instance_ids: Iterable[int] | None = None) -> FrameResult:
+                   instance_ids: Iterable[int] | None = None, threads: int = 1) -> FrameResult:
     """Describe every instance of a labelled RGB-D frame independently (spec §6.2-§6.4).
 
     Parameters
@@ -221,6 +221,10 @@ def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, int
     instance_ids:
         The ids to describe (default: every id > 0 present, ascending). An id absent from ``labels`` is
         reported as an ``EmptyMask`` skip.
+    threads:
+        Objects described concurrently by a thread pool (the heavy steps, Qhull, the filters and the image
+        arithmetic, release the GIL). The result does not depend on it: objects are independent and returned
+        in id order.
 
     Returns
     -------
@@ -236,16 +240,27 @@ def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, int
         bad = [k for k in ids if k <= 0]
         if bad:
             raise FrameInputError(f"instance_ids must be label values > 0 (0 is background), got {bad}")
-    objects: list[ObjectDescriptor] = []
-    skipped: list[tuple[int, ObjectSkip]] = []
-    for k in ids:
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise FrameInputError(f"threads={threads!r} must be an integer >= 1")
+
+    def one(k: int) -> ObjectDescriptor | ObjectSkip:
         try:
             if k not in boxes:
                 raise EmptyMask(f"instance {k} has no pixel in the label image", instance_id=k)
             cloud = object_cloud(rgb, depth_m, labels, k, intrinsics, params.cloud, box=boxes[k], validate=False)
-            objects.append(describe_cloud(cloud, params, palette))
+            return describe_cloud(cloud, params, palette)
         except ObjectSkip as e:
-            skipped.append((k, e))
+            return e
+
+    if threads > 1 and len(ids) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=min(threads, len(ids))) as pool:
+            outcomes = list(pool.map(one, ids))
+    else:
+        outcomes = [one(k) for k in ids]
+    objects = [o for o in outcomes if isinstance(o, ObjectDescriptor)]
+    skipped = [(k, o) for k, o in zip(ids, outcomes) if isinstance(o, ObjectSkip)]
     return FrameResult(objects=objects, skipped=skipped)
 
 

@@ -59,6 +59,13 @@ class FactsParams:
       merged, IQR over finite values.
     * ``layer_rule``: ``"code"`` (THOR: the reduced model only when flipped) or ``"symmetric"`` (A21: whenever
       either end of the long axis has boundary points).
+    * ``face_labels``: ``"needed"`` (default) estimates normals and labels faces only when the decision consults
+      them, i.e. when the flow rule runs (return code 4 with a1 neither the largest nor the smallest area).
+      Everywhere else THOR's decision depends on the normals only through *which sign* of each non-selected axis is
+      kept, and that choice never changes an area (faces f and f + 3 share one), the return code, the model sets or
+      the layer; so the decision is identical and ``face_counts`` / ``kept_faces`` are ``None``. ``"always"``
+      computes them for every object (THOR's behaviour, for diagnostics), at the cost of the KNN-30 normals (the
+      dominant cost of a frame).
     """
 
     knn: int = 30
@@ -68,8 +75,11 @@ class FactsParams:
     flow_radius: float = 0.05
     flow_compat: bool = True
     layer_rule: str = "code"
+    face_labels: str = "needed"
 
     def __post_init__(self) -> None:
+        if self.face_labels not in ("needed", "always"):
+            raise ConfigError(f"facts.face_labels={self.face_labels!r} must be 'needed' or 'always'.")
         if isinstance(self.knn, bool) or not isinstance(self.knn, int) or self.knn < 3:
             raise ConfigError(f"facts.knn={self.knn!r} must be an integer >= 3 (Open3D default 30).")
         for name in ("area_tolerance", "flow_radius"):
@@ -101,9 +111,11 @@ class ViewFacts:
     face_areas:
         (a1, a2, a3) areas (scaled units²) of the kept faces, a1 = the camera-facing one.
     kept_faces:
-        Face ids (0..5) of the areas, selected face first.
+        Face ids (0..5) of the areas, selected face first; ``None`` when the face labels were not needed
+        (``FactsParams.face_labels="needed"`` and no flow rule).
     face_counts:
-        Object points per face id 0..5 (of the sampled points when ``normal_stride`` > 1).
+        Object points per face id 0..5 (of the sampled points when ``normal_stride`` > 1); ``None`` like
+        ``kept_faces``.
     selected_face:
         The camera-facing face id.
     extent:
@@ -121,8 +133,8 @@ class ViewFacts:
     return_code: int
     model_sets: tuple[str, ...]
     face_areas: tuple[float, float, float]
-    kept_faces: tuple[int, int, int]
-    face_counts: tuple[int, int, int, int, int, int]
+    kept_faces: tuple[int, int, int] | None
+    face_counts: tuple[int, int, int, int, int, int] | None
     selected_face: int
     extent: tuple[float, float, float]
     layer: int
@@ -133,8 +145,9 @@ class ViewFacts:
     def to_dict(self) -> dict:
         return {
             "return_code": self.return_code, "model_sets": list(self.model_sets),
-            "face_areas": list(self.face_areas), "kept_faces": list(self.kept_faces),
-            "face_counts": list(self.face_counts), "selected_face": self.selected_face,
+            "face_areas": list(self.face_areas),
+            "kept_faces": None if self.kept_faces is None else list(self.kept_faces),
+            "face_counts": None if self.face_counts is None else list(self.face_counts), "selected_face": self.selected_face,
             "extent": list(self.extent), "layer": self.layer, "n_layers": self.n_layers,
             "need_to_flip": self.need_to_flip, "flows": None if self.flows is None else list(self.flows),
         }
@@ -142,7 +155,8 @@ class ViewFacts:
     @classmethod
     def from_dict(cls, d: dict) -> "ViewFacts":
         return cls(int(d["return_code"]), tuple(d["model_sets"]), tuple(float(v) for v in d["face_areas"]),
-                   tuple(int(v) for v in d["kept_faces"]), tuple(int(v) for v in d["face_counts"]),
+                   None if d.get("kept_faces") is None else tuple(int(v) for v in d["kept_faces"]),
+                   None if d.get("face_counts") is None else tuple(int(v) for v in d["face_counts"]),
                    int(d["selected_face"]), tuple(float(v) for v in d["extent"]), int(d["layer"]),
                    int(d["n_layers"]), bool(d["need_to_flip"]),
                    None if d.get("flows") is None else tuple(float(v) for v in d["flows"]))
@@ -469,31 +483,34 @@ def view_facts(flat: np.ndarray, n_layers: int, need_to_flip: bool, params: Fact
     obj = flat[:-2]
     cam1, cam2 = flat[-2], flat[-1]
     step = params.normal_stride  # > 1: approximate, every step-th object row queried, all rows searched
-    if normals is None:
-        normals = estimate_normals(flat, params.knn, cam2, params.knn_backend, n_query=len(obj), stride=step)
-    face_pts = obj if step == 1 else obj[::step]
-    labels = face_labels(normals[:len(face_pts)])
-    counts = np.bincount(labels, minlength=6)
     v = cam2 - cam1
     v = v / np.linalg.norm(v)
     ang = math.pi - np.arccos(np.clip(REFERENCE_NORMALS @ v, -1.0, 1.0))
     sel = int(np.argmin(ang))
-    keep = [sel]
-    for f in range(3):
-        if f != sel % 3:
-            keep.append(f if counts[f] > counts[f + 3] else f + 3)
     ext = obj.max(axis=0) - obj.min(axis=0)
     area_by_axis = (ext[1] * ext[2], ext[0] * ext[2], ext[0] * ext[1])
-    areas = tuple(float(area_by_axis[f % 3]) for f in keep)
+    # Areas depend only on the axes of the kept faces (faces f and f + 3 share one), so the return code is known
+    # before any normal is estimated.
+    axes = [sel % 3] + [f for f in range(3) if f != sel % 3]
+    areas = tuple(float(area_by_axis[a]) for a in axes)
     code = cmp3(*areas, tol=params.area_tolerance)
-    flows = None
-    if needs_flow(code, areas):
-        flows = tuple(face_flow(face_pts[labels == f], f, params.flow_radius, params.flow_compat) for f in keep)
+    flow_needed = needs_flow(code, areas)
+    counts = keep = flows = None
+    if flow_needed or params.face_labels == "always":
+        if normals is None:
+            normals = estimate_normals(flat, params.knn, cam2, params.knn_backend, n_query=len(obj), stride=step)
+        face_pts = obj if step == 1 else obj[::step]
+        labels = face_labels(normals[:len(face_pts)])
+        counts = np.bincount(labels, minlength=6)
+        keep = [sel] + [f if counts[f] > counts[f + 3] else f + 3 for f in axes[1:]]
+        if flow_needed:
+            flows = tuple(face_flow(face_pts[labels == f], f, params.flow_radius, params.flow_compat) for f in keep)
     sets = choose_model(code, areas, flows)
     low, high = flip_counts
     layer = select_layer(n_layers, need_to_flip, max_layers, occluded_any_end=(low > 0 or high > 0),
                          rule=params.layer_rule)
-    return ViewFacts(return_code=code, model_sets=sets, face_areas=areas, kept_faces=tuple(keep),
-                     face_counts=tuple(int(c) for c in counts), selected_face=sel,
+    return ViewFacts(return_code=code, model_sets=sets, face_areas=areas,
+                     kept_faces=None if keep is None else tuple(keep),
+                     face_counts=None if counts is None else tuple(int(c) for c in counts), selected_face=sel,
                      extent=tuple(float(e) for e in ext), layer=layer, n_layers=int(n_layers),
                      need_to_flip=bool(need_to_flip), flows=flows)
