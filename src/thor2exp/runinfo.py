@@ -42,18 +42,32 @@ def git_commit(repo: Path | None = None) -> dict[str, Any]:
         return {"commit": None, "dirty": None}
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (no torn files on a crash)."""
+def atomic_write_bytes(path: Path, data: bytes, unchanged_ok: bool = False) -> bool:
+    """Write ``data`` to ``path`` through a temporary file and ``os.replace`` (no torn files on a crash).
+
+    The file gets mode 0644 (readable by all, like a plain ``open``), not ``mkstemp``'s private 0600. With
+    ``unchanged_ok`` an existing file with identical bytes is left alone (its mtime too, which keeps input
+    manifests and cache keys stable). Returns whether the file was written.
+    """
     path = Path(path)
+    if unchanged_ok and path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:
+        return False
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    return True
+
+
+def atomic_write_text(path: Path, text: str, unchanged_ok: bool = False) -> bool:
+    """:func:`atomic_write_bytes` for UTF-8 text."""
+    return atomic_write_bytes(path, text.encode("utf-8"), unchanged_ok=unchanged_ok)
 
 
 def write_run_info(run_dir: Path, config: Mapping[str, Any] | Any, extra: Mapping[str, Any] | None = None) -> Path:

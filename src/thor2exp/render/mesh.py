@@ -20,6 +20,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..runinfo import atomic_write_bytes
 from ..errors import DatasetError
 
 __all__ = [
@@ -479,23 +480,6 @@ def write_textured_obj(mesh: TexturedMesh, folder: str | Path) -> Path:
             continue
         atomic_write_bytes(target, data)
     return folder / "textured.obj"
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    import os
-    import tempfile
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def mesh_files(obj_path: str | Path) -> list[Path]:

@@ -1236,7 +1236,8 @@ def generate_scenes(objects: Sequence[ObjectSpec], root: str | Path, params: Sce
     meta = _dataset_yaml(objs, plans, params)
     _check_root(root, meta, overwrite)
     root.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(root / "dataset.yaml", yaml.safe_dump(meta, sort_keys=False, width=200))
+    # Unchanged content is not rewritten: its mtime enters the input manifest of the descriptor cache.
+    atomic_write_text(root / "dataset.yaml", yaml.safe_dump(meta, sort_keys=False, width=200), unchanged_ok=True)
 
     todo = [(k, i) for k in range(len(plans)) for i in range(params.frames_per_video)]
     bar = None

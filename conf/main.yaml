@@ -1,0 +1,31 @@
+# thor2-main: the end-to-end job on the embedded default (procedural objects rendered by the project itself).
+#   thor2-main                                   # the default: a coarse view sphere, 18 scene frames
+#   thor2-main workers=1 render.views.azimuth_step_deg=5 render.views.polar_step_deg=5   # THOR's full sphere
+#   thor2-main colornet=grid16 data_root=/data/thor2 cache_dir=/data/thor2/cache
+# Stages write into numbered sub-folders of the run folder; data and the descriptor cache live under data_root and
+# cache_dir and are reused by later runs (every stage resumes).
+defaults:
+  - hydra: default
+  - colornet: default
+  - descriptor: default
+  - render/objects@render.objects: procedural
+  - render@render.views: views
+  - render@render.scenes: scenes
+  - _self_
+
+data_root: ${oc.env:THOR2EXP_OUTPUTS,outputs}/default
+cache_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/cache
+workers: 2
+progress: true
+contact:
+  tile_width: 320
+  n_views: 4
+  n_scenes: 4
+render:
+  views:                    # 12 azimuths x 5 polar angles = 60 views per object (THOR: 5° steps, 2376 views)
+    azimuth_step_deg: 30
+    polar_step_deg: 40
+  scenes:                   # 2 environments x 3 occlusion levels x 3 categories, light 1, one frame each
+    lights: [1]
+    videos_per_condition: 1
+    frames_per_video: 1
