@@ -1,7 +1,9 @@
 """Frozen parameter dataclasses of the descriptor stage (defaults = THOR reference values).
 
-Config keys equal field names (``conf/descriptor/*.yaml`` is built from these), so
-``thor2exp.config.build_params(DescriptorParams, cfg.descriptor, "descriptor")`` gives a validated object.
+Config keys equal field names: they form the ``descriptors`` block of ``conf/descriptor/*.yaml`` (whose top level
+is :class:`thor2exp.describe.DescribeParams`), so
+``thor2exp.config.build_params(DescriptorParams, cfg.descriptor.descriptors, "descriptor.descriptors")`` gives a
+validated object.
 Every field is checked in ``__post_init__``; a bad value raises :class:`~thor2exp.errors.ConfigError`
 naming the key and the fix.
 
