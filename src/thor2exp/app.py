@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from .config import _to_plain
+from .config import to_plain
 from .errors import ConfigError, require_keys
 from .runinfo import atomic_write_text, write_run_info
 
@@ -46,7 +46,7 @@ def run_main(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     from .render.app import run_render
 
     t_start = time.perf_counter()
-    c = dict(_to_plain(cfg) or {})
+    c = dict(to_plain(cfg) or {})
     c.pop("hydra", None)
     require_keys(c, _KEYS, "main")
     for key in ("data_root", "cache_dir"):

@@ -15,7 +15,8 @@ from .errors import ConfigError
 T = TypeVar("T")
 
 
-def _to_plain(value: Any) -> Any:
+def to_plain(value: Any) -> Any:
+    """An OmegaConf container -> plain (resolved) dicts and lists; anything else is returned as it is."""
     try:
         from omegaconf import DictConfig, ListConfig, OmegaConf
 
@@ -63,7 +64,7 @@ def build_params(cls: type[T], mapping: Mapping[str, Any] | Any | None, where: s
     become tuples where the field is a tuple.
     """
     where = where or cls.__name__
-    mapping = _to_plain(mapping) or {}
+    mapping = to_plain(mapping) or {}
     if dataclasses.is_dataclass(mapping) and isinstance(mapping, cls):
         return mapping
     if not isinstance(mapping, Mapping):

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..config import _to_plain
+from ..config import to_plain
 from ..errors import ConfigError, require_keys
 from ..runinfo import atomic_write_text, write_run_info
 
@@ -46,7 +46,7 @@ def stage_from_config(dataset: Mapping[str, Any], descriptor: Mapping[str, Any] 
     from .datamodules import colornet_dir, colornet_params, describe_params
     from .stages import FrameDescriptorStage, SyntheticDescriptorStage
 
-    dataset = dict(_to_plain(dataset) or {})
+    dataset = dict(to_plain(dataset) or {})
     if "_target_" not in dataset:
         raise ConfigError("dataset: missing `_target_`; pick a dataset config, e.g. dataset=synthetic or dataset=uwis")
     if dataset.get("root") in (None, "", "???"):
@@ -73,7 +73,7 @@ def run_prepare(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     from .datamodules import prepare_stage
 
     t0 = time.perf_counter()
-    c = dict(_to_plain(cfg) or {})
+    c = dict(to_plain(cfg) or {})
     require_keys(c, _APP_KEYS, "prepare_app")
     for key in ("dataset", "cache_dir"):
         if c.get(key) in (None, "", "???"):

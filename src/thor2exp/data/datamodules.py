@@ -363,9 +363,9 @@ class EvalDataModule(L.LightningDataModule):
                  frames_per_unit: int | None = 64):
         super().__init__()
         self.save_hyperparameters()
-        from ..config import _to_plain
+        from ..config import to_plain
 
-        self.dataset_cfg = dict(_to_plain(dataset))
+        self.dataset_cfg = dict(to_plain(dataset))
         self.cache_dir = str(cache_dir)
         self.describe = describe_params(describe)
         self.colornet = colornet_params(colornet)

@@ -393,10 +393,10 @@ def build_reader(cfg: Mapping[str, Any] | Any) -> Any:
     import importlib
     import inspect
 
-    from ..config import _to_plain
+    from ..config import to_plain
     from ..errors import require_keys
 
-    cfg = dict(_to_plain(cfg) or {})
+    cfg = dict(to_plain(cfg) or {})
     target = cfg.pop("_target_", None)
     if target is None:
         raise ConfigError(f"dataset: missing `_target_`; use one of {sorted(READER_TARGETS)} or their class paths")

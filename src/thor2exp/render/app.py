@@ -27,7 +27,7 @@ import json
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..config import build_params
+from ..config import build_params, to_plain
 from ..errors import ConfigError, require_keys
 from ..runinfo import atomic_write_text, write_run_info
 from .contact import ContactSheetParams, write_contact_sheet
@@ -41,16 +41,10 @@ _JOBS = ("views", "scenes", "both")
 
 
 def _plain(cfg: Any) -> dict[str, Any]:
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-    except ImportError:  # pragma: no cover
-        pass
-    if not isinstance(cfg, Mapping):
+    c = to_plain(cfg)
+    if not isinstance(c, Mapping):
         raise ConfigError(f"render app: expected a mapping config, got {type(cfg).__name__}")
-    return dict(cfg)
+    return dict(c)
 
 
 def run_render(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
