@@ -50,6 +50,7 @@ __all__ = [
     "CATEGORIES",
     "VideoConditions",
     "UWIS_VIDEO_TABLE",
+    "UWIS_VIDEO_CELLS",
     "decode_video",
     "select_videos",
     "UWISReader",
@@ -69,8 +70,9 @@ OCCLUSION_LEVELS = (1, 2, 3)
 OCCLUSION_NAMES = {1: "none", 2: "low", 3: "high"}
 CATEGORIES = ("kitchen", "food", "tools")
 
-# Spec §7 table: (light, level) -> category -> (warehouse, warehouse, lounge, lounge) video ids.
-_TABLE: dict[tuple[int, int], dict[str, tuple[int, int, int, int]]] = {
+#: Spec §7 table: (light, level) -> category -> (warehouse, warehouse, lounge, lounge) video ids. The scene
+#: generator (``thor2exp.render.scenes``) writes into exactly these ids.
+UWIS_VIDEO_CELLS: dict[tuple[int, int], dict[str, tuple[int, int, int, int]]] = {
     (1, 1): {"kitchen": (41, 42, 176, 177), "food": (32, 33, 167, 168), "tools": (50, 51, 185, 186)},
     (1, 2): {"kitchen": (44, 45, 179, 180), "food": (35, 36, 170, 171), "tools": (53, 54, 188, 189)},
     (1, 3): {"kitchen": (46, 48, 182, 183), "food": (38, 39, 173, 174), "tools": (56, 57, 191, 192)},
@@ -106,7 +108,7 @@ def _environment_of(video: int) -> str:
 
 def _build_table() -> dict[int, VideoConditions]:
     out: dict[int, VideoConditions] = {}
-    for (light, level), cells in _TABLE.items():
+    for (light, level), cells in UWIS_VIDEO_CELLS.items():
         for category, ids in cells.items():
             for vid in ids:
                 out[vid] = VideoConditions(vid, _environment_of(vid), light, level, category)

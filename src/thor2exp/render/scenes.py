@@ -42,6 +42,7 @@ from ..camera import Intrinsics
 from ..config import params_to_dict
 from ..errors import ConfigError, Thor2Error
 from ..hashing import stable_hash
+from ..data.uwis import CATEGORIES, ENVIRONMENTS, OCCLUSION_NAMES, UWIS_VIDEO_CELLS
 from ..runinfo import atomic_write_text
 from .mesh import ObjectSpec, TexturedMesh, transform_points
 from .raycast import Camera, Light, Renderer, colour_temperature_rgb, look_at
@@ -88,22 +89,13 @@ DATASET_VERSION = 1
 #: Bumped whenever the generator's output for the same parameters changes (enters the dataset key).
 GENERATOR_VERSION = 1
 
-#: Occlusion level (UW-IS "separation" level) -> the paper's name (spec §7, [I]).
-LEVEL_NAMES = {1: "none", 2: "low", 3: "high"}
+#: Occlusion level (UW-IS "separation" level) -> the paper's name, and the spec §7 video-id table: the reader's
+#: own definitions, so generated scenes decode exactly like real UW-IS data.
+LEVEL_NAMES = OCCLUSION_NAMES
 _LEVEL_IDS = {v: k for k, v in LEVEL_NAMES.items()}
-_ENVIRONMENTS = ("warehouse", "lounge")
-_CATEGORIES = ("kitchen", "food", "tools")
-
-#: Spec §7 table: (light, level) -> category -> (warehouse, warehouse, lounge, lounge) video ids. Generated scenes
-#: use exactly these ids (the reader decodes the conditions from them).
-UWIS_SCENE_VIDEOS: dict[tuple[int, int], dict[str, tuple[int, int, int, int]]] = {
-    (1, 1): {"kitchen": (41, 42, 176, 177), "food": (32, 33, 167, 168), "tools": (50, 51, 185, 186)},
-    (1, 2): {"kitchen": (44, 45, 179, 180), "food": (35, 36, 170, 171), "tools": (53, 54, 188, 189)},
-    (1, 3): {"kitchen": (46, 48, 182, 183), "food": (38, 39, 173, 174), "tools": (56, 57, 191, 192)},
-    (2, 1): {"kitchen": (68, 69, 203, 204), "food": (77, 78, 212, 213), "tools": (59, 60, 194, 195)},
-    (2, 2): {"kitchen": (71, 72, 206, 207), "food": (80, 81, 215, 216), "tools": (62, 63, 197, 198)},
-    (2, 3): {"kitchen": (74, 75, 209, 210), "food": (83, 84, 218, 219), "tools": (65, 66, 200, 201)},
-}
+_ENVIRONMENTS = ENVIRONMENTS
+_CATEGORIES = CATEGORIES
+UWIS_SCENE_VIDEOS = UWIS_VIDEO_CELLS
 
 # Instance ids of the static background meshes in the renderer (objects use 1..k; labels.png maps these to 0).
 _TABLE_ID, _WALL_ID, _FLOOR_ID = 1001, 1002, 1003
