@@ -27,6 +27,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..config import to_plain
 from ..errors import ConfigError, CorruptInput, ObjectSkip, SkipCounter
 from .cache import KeyInputs, UnitResult
 
@@ -390,13 +391,8 @@ _COND_KEYS = ("environment", "light", "occlusion", "camera", "category")
 
 
 def _plain(obj: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(obj, (DictConfig, ListConfig)):
-            return OmegaConf.to_container(obj, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
+    """Config or record values -> JSON-ready builtins (OmegaConf containers, numpy scalars, paths)."""
+    obj = to_plain(obj)
     if isinstance(obj, Mapping):
         return {str(k): _plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
