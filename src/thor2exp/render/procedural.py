@@ -84,6 +84,13 @@ def _lathe(profile: np.ndarray, n_seg: int = 48) -> tuple[np.ndarray, np.ndarray
     r = prof[:, 0][:, None]
     verts = np.stack([r * np.cos(th)[None, :], r * np.sin(th)[None, :],
                       np.repeat(prof[:, 1][:, None], n_seg + 1, axis=1)], axis=2).reshape(-1, 3)
+    tris, uvs = _grid_triangles(P, n_seg, v)
+    return verts, tris, uvs
+
+
+def _grid_triangles(P: int, n_seg: int, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles and per-corner uvs of a (P rings) x (n_seg + 1 columns) vertex grid (ring-major), u = column /
+    n_seg, v = ``v`` (P,) per ring; two triangles (a, b, c), (a, c, d) per quad."""
     u = np.linspace(0.0, 1.0, n_seg + 1)
     ii, jj = np.meshgrid(np.arange(P - 1), np.arange(n_seg), indexing="ij")
     ii, jj = ii.ravel(), jj.ravel()
@@ -97,7 +104,7 @@ def _lathe(profile: np.ndarray, n_seg: int = 48) -> tuple[np.ndarray, np.ndarray
     uv_c = np.stack([u[jj + 1], v[ii + 1]], 1)
     uv_d = np.stack([u[jj], v[ii + 1]], 1)
     uvs = np.concatenate([np.stack([uv_a, uv_b, uv_c], 1), np.stack([uv_a, uv_c, uv_d], 1)])
-    return verts, tris, uvs
+    return tris, uvs
 
 
 def _tube(centre: np.ndarray, radius: np.ndarray, n_seg: int = 32,
@@ -128,20 +135,8 @@ def _tube(centre: np.ndarray, radius: np.ndarray, n_seg: int = 32,
     seg = np.linalg.norm(np.diff(c, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     v = s / s[-1]
-    u = np.linspace(0.0, 1.0, n_seg + 1)
-    ii, jj = np.meshgrid(np.arange(P - 1), np.arange(n_seg), indexing="ij")
-    ii, jj = ii.ravel(), jj.ravel()
-    a = ii * (n_seg + 1) + jj
-    b = a + 1
-    cc = a + (n_seg + 1) + 1
-    d = a + (n_seg + 1)
     # orientation: outward normal (N cos + B sin); (a, b, c) runs counter-clockwise seen from outside
-    tris = np.concatenate([np.stack([a, b, cc], 1), np.stack([a, cc, d], 1)])
-    uv_a = np.stack([u[jj], v[ii]], 1)
-    uv_b = np.stack([u[jj + 1], v[ii]], 1)
-    uv_c = np.stack([u[jj + 1], v[ii + 1]], 1)
-    uv_d = np.stack([u[jj], v[ii + 1]], 1)
-    uvs = np.concatenate([np.stack([uv_a, uv_b, uv_c], 1), np.stack([uv_a, uv_c, uv_d], 1)])
+    tris, uvs = _grid_triangles(P, n_seg, v)
     return verts, tris, uvs
 
 
