@@ -5,9 +5,12 @@
   target <= 5 ms median; with its parts (VN + final transforms, of which the convex hull; TOPS + TOPS2).
 * ``frame``: ``describe_frame`` on a synthetic 1280 x 720 frame with six boxes / cylinders at 0.8-1.5 m
   (``thor2exp.geometry.testing.demo_frame``: analytic ray casting, 0.5 mm depth noise, millimetre depth),
-  images -> clouds (filters) -> descriptors (TOPS + TOPS2) -> view facts, single thread, target <= 60 ms;
-  with a per-stage breakdown (the stages timed separately on the same objects), and once more with the
-  approximate view facts ``facts.normal_stride=4`` (KNN normals for every 4th point only).
+  images -> clouds (filters) -> descriptors (TOPS + TOPS2) -> view facts, ``describe_frame(..., threads=2)``
+  (objects on a 2-thread pool; same results as one thread, checked), target <= 60 ms; also with one thread
+  (reported, no target), with a per-stage breakdown (the stages timed separately on the same objects, one
+  thread), and once more with ``facts.face_labels=always`` (KNN-30 normals and face labels for every object, as
+  THOR computes them; the default computes them only when the flow rule consults them, same decision). The
+  per-object work stays single-threaded inside (BLAS, OpenCV and Open3D limited to 1).
 * ``persim``: the same slices' diagrams rasterised by persim (``ImageGrid(backend="persim")``) vs the
   descriptors engineer's table-driven images; reports the speed-up (the images must be equal).
 * ``radius``: the exact radius outlier filter (220 @ 5 cm) vs Open3D's ``remove_radius_outlier`` and vs a
@@ -106,19 +109,26 @@ def run(quick: bool = False) -> list[dict]:
         rows.append(result(name, wall * 1e3, "ms", cpu_ms=round(cpu * 1e3, 3)))
 
     # -- whole frame --------------------------------------------------------------------------------------
-    def frame():
-        return describe_frame(rgb, depth, labels, K, params, palette=palette)
+    def frame(threads: int = 2):
+        return describe_frame(rgb, depth, labels, K, params, palette=palette, threads=threads)
 
     res = frame()
+    res1 = frame(1)
+    same = all(np.array_equal(a.images, b.images) and np.array_equal(a.embeddings, b.embeddings)
+               for a, b in zip(res.objects, res1.objects)) and len(res.objects) == len(res1.objects)
     wall, cpu = _median(frame, rep, warmup=1)
-    rows.append(result("frame: 6 objects 1280x720, images -> TOPS/TOPS2 + view facts", wall * 1e3, "ms",
-                       target="<= 60 ms", ok=wall <= 0.060, cpu_ms=round(cpu * 1e3, 3),
-                       objects=len(res.objects), skipped=len(res.skipped), points=int(sum(sizes.values()))))
+    rows.append(result("frame: 6 objects 1280x720, images -> TOPS/TOPS2 + view facts (threads=2)", wall * 1e3,
+                       "ms", target="<= 60 ms", ok=wall <= 0.060 and same, cpu_ms=round(cpu * 1e3, 3),
+                       objects=len(res.objects), skipped=len(res.skipped), points=int(sum(sizes.values())),
+                       same_as_1_thread=bool(same)))
+    wall, cpu = _median(lambda: frame(1), rep, warmup=1)
+    rows.append(result("frame, single thread (threads=1)", wall * 1e3, "ms", cpu_ms=round(cpu * 1e3, 3)))
 
-    approx = build_params(DescribeParams, {"facts": {"normal_stride": 4}})
-    wall, cpu = _median(lambda: describe_frame(rgb, depth, labels, K, approx, palette=palette), rep, warmup=1)
-    rows.append(result("frame, approximate view facts (facts.normal_stride=4)", wall * 1e3, "ms",
-                       target="<= 60 ms", ok=wall <= 0.060, cpu_ms=round(cpu * 1e3, 3)))
+    always = build_params(DescribeParams, {"facts": {"face_labels": "always"}})
+    wall, cpu = _median(lambda: describe_frame(rgb, depth, labels, K, always, palette=palette, threads=2), rep,
+                        warmup=1)
+    rows.append(result("frame, face labels for every object (facts.face_labels=always, threads=2)", wall * 1e3,
+                       "ms", cpu_ms=round(cpu * 1e3, 3)))
 
     # per-stage breakdown over the six objects (same work as describe_frame, timed stage by stage)
     aligned = {k: align_object(c, params.view) for k, c in clouds.items()}
@@ -130,7 +140,7 @@ def run(quick: bool = False) -> list[dict]:
         "view normalisation + final transforms": lambda: [align_object(c, params.view) for c in clouds.values()],
         "TOPS + TOPS2": lambda: [compute_descriptors(a.points, a.colors, palette, params.descriptors, True)
                                  for a in aligned.values()],
-        "view facts (KNN-30 normals, faces, areas, rules)":
+        "view facts (areas, rules; KNN-30 normals only when the flow rule runs)":
             lambda: [view_facts(a.flat, descs[k].n_layers, a.need_to_flip, params.facts, a.flip_counts)
                      for k, a in aligned.items()],
     }

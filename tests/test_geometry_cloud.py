@@ -198,3 +198,24 @@ def test_cropped_contour_equals_full_image(rng):
     # boundary points = the flagged contour pixels of the LARGEST component (bottom / right border cuts)
     assert int(cloud.boundary.sum()) == int(full.sum()) > 0
     assert not full[0:15, 5:20].any()  # the smaller component's border pixels are not on the largest contour
+
+
+def test_canonical_order_run_local_sort_equals_full_lexsort():
+    # describe.canonical_order only re-sorts the runs of equal x; it must equal the full (x, y, z) lexsort,
+    # and the full 7-key sort when points repeat.
+    from thor2exp.describe import canonical_order
+
+    rng = np.random.default_rng(5)
+    for t in range(150):
+        n = int(rng.integers(1, 60))
+        p = rng.integers(0, 4, (n, 3)).astype(float) * 0.5
+        if t % 3 == 0:
+            p = rng.normal(size=(n, 3))
+            p[rng.random(n) < 0.3, 0] = 0.25
+        c = rng.integers(0, 3, (n, 3)).astype(np.uint8)
+        b = rng.random(n) < 0.5
+        o = np.lexsort((p[:, 2], p[:, 1], p[:, 0]))
+        if (np.diff(p[o], axis=0) == 0).all(axis=1).any():
+            o = np.lexsort((c[:, 2], c[:, 1], c[:, 0], b, p[:, 2], p[:, 1], p[:, 0]))
+        r = canonical_order(ObjectCloud(p, c, b, 1))
+        assert np.array_equal(r.points, p[o]) and np.array_equal(r.colors, c[o]) and np.array_equal(r.boundary, b[o])

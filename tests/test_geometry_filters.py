@@ -119,3 +119,26 @@ def test_radius_filter_order_invariant_and_validates(rng):
         radius_outlier_mask(pts, 0, 0.05)
     with pytest.raises(ConfigError):
         radius_outlier_mask(pts, 220, -1.0)
+
+
+def test_dense_unique_equals_np_unique(rng):
+    from thor2exp.geometry.filters import _dense_unique
+
+    for n, hi in ((1, 1), (50, 7), (2000, 300), (5000, 100_000)):
+        key = rng.integers(0, hi, n).astype(np.int64)
+        u, inv = _dense_unique(key, hi)
+        ru, rinv = np.unique(key, return_inverse=True)
+        assert u.dtype == ru.dtype and np.array_equal(u, ru)
+        assert inv.dtype == np.int64 and np.array_equal(inv, rinv.reshape(-1))
+
+
+def test_voxel_dense_and_sorted_key_paths_agree(rng, monkeypatch):
+    import thor2exp.geometry.filters as filters
+
+    pts = rng.normal(0, 0.05, (3000, 3)) + 1.0
+    cols = rng.integers(0, 256, (3000, 3)).astype(np.uint8)
+    dense = voxel_down_sample(pts, 0.004, cols)
+    monkeypatch.setattr(filters, "_MAX_DENSE_VOXELS", 0)  # force the np.unique path
+    ref = voxel_down_sample(pts, 0.004, cols)
+    for a, b in zip(dense, ref):
+        assert a.tobytes() == b.tobytes()

@@ -285,3 +285,14 @@ def test_digitize_uniform_equals_numpy(seed, right, kind):
     x = np.concatenate([rng.uniform(grid[0] - 0.2, grid[-1] + 0.2, 500), grid, np.nextafter(grid, np.inf),
                         np.nextafter(grid, -np.inf), np.round(rng.uniform(0, 1, 200), 2)])
     np.testing.assert_array_equal(digitize_uniform(x, grid, right), np.digitize(x, grid, right=right))
+
+
+def test_col_min_max_bit_identical(rng):
+    from thor2exp.geometry._fast import col_max, col_min
+
+    for a in (rng.normal(size=(1, 3)), rng.normal(size=(500, 3)), rng.integers(-9, 9, (77, 3)),
+              np.asfortranarray(rng.normal(size=(40, 2))), rng.normal(size=(30, 5))[::2, 1:4]):
+        for mine, ref in ((col_min(a), a.min(axis=0)), (col_max(a), a.max(axis=0))):
+            assert mine.dtype == ref.dtype and mine.shape == ref.shape and mine.tobytes() == ref.tobytes()
+    b = np.array([[1.0, np.nan], [0.0, 2.0]])
+    assert np.array_equal(col_min(b), b.min(axis=0), equal_nan=True)

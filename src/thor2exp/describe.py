@@ -167,9 +167,18 @@ def canonical_order(cloud: ObjectCloud) -> ObjectCloud:
     """
     p, c, b = cloud.points, cloud.colors, cloud.boundary
     order = np.argsort(p[:, 0], kind="stable")
-    if len(order) > 1 and (np.diff(p[order, 0]) == 0).any():  # equal x somewhere: sort by (x, y, z)
-        order = np.lexsort((p[:, 2], p[:, 1], p[:, 0]))
-        if (np.diff(p[order], axis=0) == 0).all(axis=1).any():  # duplicate points: break ties fully
+    xs = p[order, 0]
+    tie = xs[1:] == xs[:-1]
+    if len(order) > 1 and tie.any():  # equal x somewhere: sort by (x, y, z)
+        # Only the runs of equal x need reordering: sort just their rows by (x, y, z). The positions of the runs
+        # are contiguous and x-sorted, ties keep input order (both sorts are stable), so this equals
+        # ``np.lexsort((z, y, x))`` of all rows exactly.
+        pos = np.flatnonzero(np.concatenate(([False], tie)) | np.concatenate((tie, [False])))
+        sub = order[pos]
+        sub = sub[np.lexsort((p[sub, 2], p[sub, 1], p[sub, 0]))]
+        order[pos] = sub
+        ps = p[sub]
+        if (ps[1:] == ps[:-1]).all(axis=1).any():  # duplicate points (only possible within a run): full ties
             order = np.lexsort((c[:, 2], c[:, 1], c[:, 0], b, p[:, 2], p[:, 1], p[:, 0]))
     if np.array_equal(order, np.arange(len(order))):
         return cloud
@@ -255,8 +264,15 @@ def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, int
     if threads > 1 and len(ids) > 1:
         from concurrent.futures import ThreadPoolExecutor
 
+        # Largest objects first (bounding-box area as the size proxy) balances the workers; results are
+        # collected back in id order, so the output does not depend on the schedule.
+        def area(k: int) -> int:
+            b = boxes.get(k)
+            return 0 if b is None else (b[1] - b[0]) * (b[3] - b[2])
+
         with ThreadPoolExecutor(max_workers=min(threads, len(ids))) as pool:
-            outcomes = list(pool.map(one, ids))
+            futures = {i: pool.submit(one, ids[i]) for i in sorted(range(len(ids)), key=lambda i: -area(ids[i]))}
+            outcomes = [futures[i].result() for i in range(len(ids))]
     else:
         outcomes = [one(k) for k in ids]
     objects = [o for o in outcomes if isinstance(o, ObjectDescriptor)]

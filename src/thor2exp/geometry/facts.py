@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
+from ._fast import col_max, col_min
 
 __all__ = [
     "FactsParams",
@@ -487,7 +488,7 @@ def view_facts(flat: np.ndarray, n_layers: int, need_to_flip: bool, params: Fact
     v = v / np.linalg.norm(v)
     ang = math.pi - np.arccos(np.clip(REFERENCE_NORMALS @ v, -1.0, 1.0))
     sel = int(np.argmin(ang))
-    ext = obj.max(axis=0) - obj.min(axis=0)
+    ext = col_max(obj) - col_min(obj)
     area_by_axis = (ext[1] * ext[2], ext[0] * ext[2], ext[0] * ext[1])
     # Areas depend only on the axes of the kept faces (faces f and f + 3 share one), so the return code is known
     # before any normal is estimated.

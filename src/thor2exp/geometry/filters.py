@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from ..errors import ConfigError
+from ._fast import col_max, col_min
 
 __all__ = ["voxel_down_sample", "voxel_indices", "radius_outlier_mask", "radius_counts_exact"]
 
@@ -27,6 +28,9 @@ __all__ = ["voxel_down_sample", "voxel_indices", "radius_outlier_mask", "radius_
 # evaluated where the lower bound does not keep the cell); the bounds then decide ~97-99 % of the points of a
 # typical object (4 left 10-20 % undecided, 8 makes the stencils 3x larger).
 _CELLS_PER_RADIUS = 6
+# voxel_down_sample uses an occupancy table instead of a sort while the packed key range is at most this many
+# voxels (5 bytes each: a few MB for an object's bounding box at 3 mm).
+_MAX_DENSE_VOXELS = 1 << 22
 # A dense count grid larger than this falls back to the exact ragged count on a coarser grid.
 _MAX_DENSE_CELLS = 1 << 22
 
@@ -49,12 +53,16 @@ def voxel_indices(points: np.ndarray, voxel: float) -> np.ndarray:
     ``floor((p - (p_min - voxel/2)) / voxel)`` evaluated in the same order as Open3D's
     ``VoxelDownSample`` (the anchor ``p_min - 0.5 voxel`` is formed first).
     """
-    points = _check_points(points)
+    return _voxel_indices(_check_points(points), voxel)
+
+
+def _voxel_indices(points: np.ndarray, voxel: float) -> np.ndarray:
+    """:func:`voxel_indices` of already checked (N, 3) float64 points."""
     if not (voxel > 0 and math.isfinite(voxel)):
         raise ConfigError(f"voxel size must be a finite number > 0, got {voxel!r}")
     if len(points) == 0:
         return np.zeros((0, 3), dtype=np.int64)
-    anchor = points.min(axis=0) - voxel * 0.5
+    anchor = col_min(points) - voxel * 0.5
     return np.floor((points - anchor) / voxel).astype(np.int64)
 
 
@@ -85,11 +93,15 @@ def voxel_down_sample(points: np.ndarray, voxel: float, colors: np.ndarray | Non
             raise ValueError(f"colors must have shape ({n}, 3) like points, got {colors.shape}")
     if n == 0:
         return np.zeros((0, 3)), (None if colors is None else np.zeros((0, 3)))
-    idx = voxel_indices(points, voxel)
-    span = idx.max(axis=0) + 1
-    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
+    idx = _voxel_indices(points, voxel)
+    span = col_max(idx) + 1
+    n_keys = float(span[0]) * float(span[1]) * float(span[2])
+    if n_keys < 2.0 ** 62:
         key = (idx[:, 0] * span[1] + idx[:, 1]) * span[2] + idx[:, 2]
-        uniq, inverse = np.unique(key, return_inverse=True)
+        if n_keys <= _MAX_DENSE_VOXELS:
+            uniq, inverse = _dense_unique(key, int(n_keys))
+        else:
+            uniq, inverse = np.unique(key, return_inverse=True)
     else:  # astronomically many voxels: unique rows instead of a packed key
         uniq, inverse = np.unique(idx, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
@@ -106,6 +118,19 @@ def voxel_down_sample(points: np.ndarray, voxel: float, colors: np.ndarray | Non
         for d in range(3):
             out_c[:, d] = np.bincount(inverse, weights=c[:, d], minlength=m) / counts
     return out, out_c
+
+
+def _dense_unique(key: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(key, return_inverse=True)`` for (N,) int64 keys in ``[0, n_keys)``, by an occupancy table.
+
+    O(N + n_keys) instead of a sort; the same sorted unique keys (M,) int64 and inverse (N,) int64 (tested).
+    """
+    present = np.zeros(n_keys, dtype=bool)
+    present[key] = True
+    uniq = np.flatnonzero(present)
+    rank = np.empty(n_keys, dtype=np.int32 if len(uniq) < 2 ** 31 else np.int64)
+    rank[uniq] = np.arange(len(uniq))
+    return uniq, rank[key].astype(np.int64)
 
 
 def radius_counts_exact(points: np.ndarray, radius: float, queries: np.ndarray | None = None) -> np.ndarray:
@@ -180,7 +205,10 @@ def _exact_above(points: np.ndarray, grid: "_CellGrid", queries: np.ndarray, rad
     """``count(q) > nb_points`` for the query indices, exact in Open3D's strict semantics."""
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(points)
+    # The tree's shape does not change the decisions: every count that decides is taken at radius (1 -+ 1e-9),
+    # far beyond the rounding of a node bound or a distance, and ties go to the exact count. An unbalanced
+    # (sliding-midpoint), non-compact tree with 32-point leaves builds about twice as fast.
+    tree = cKDTree(points, leafsize=32, balanced_tree=False, compact_nodes=False)
     q = points[queries]
     lo = np.asarray(tree.query_ball_point(q, radius * (1.0 - 1e-9), return_length=True, workers=1))
     out = lo > nb_points
@@ -206,10 +234,10 @@ class _CellGrid:
         self.r2 = self.radius * self.radius
         n = len(points)
         h = self.radius / k
-        lo = points.min(axis=0)
+        lo = col_min(points)
         cell = np.floor((points - lo) / h).astype(np.int64)
         pad = k + 2
-        dims = cell.max(axis=0) + 1 + 2 * pad
+        dims = col_max(cell) + 1 + 2 * pad
         self.dense = float(np.prod(dims.astype(np.float64))) <= _MAX_DENSE_CELLS
         if not self.dense:
             # Too large for a dense grid at this resolution: a coarse grid with cell = radius suffices for
@@ -218,7 +246,7 @@ class _CellGrid:
             h = self.radius
             cell = np.floor((points - lo) / h).astype(np.int64)
             pad = 2
-            dims = cell.max(axis=0) + 1 + 2 * pad
+            dims = col_max(cell) + 1 + 2 * pad
         self.k, self.h, self.pad = k, h, pad
         self.dims = dims
         cell += pad

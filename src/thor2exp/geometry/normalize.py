@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from ..errors import ConfigError, DegenerateGeometry, RasterOverflow, TooFewPoints
+from ._fast import col_min
 from .cloud import ObjectCloud, frozen
 from .transforms import append_markers, rot_x, rot_y, rot_z
 
@@ -287,10 +288,10 @@ def align_object(cloud: ObjectCloud, params: ViewParams = ViewParams()) -> Align
     if z[-1] - z[:-2].min() > 0:  # orientCamBottom, relative to the object's lowest point
         r = rot_x(math.pi) @ r
     flat = post * (d @ r.T + c)
-    flat = flat - flat[:-2].min(axis=0)
+    flat = flat - col_min(flat[:-2])
     # Ry(tilt) about the centroid followed by T: the centre only shifts the result, which T removes
     final = flat[:-2] @ rot_y(params.tilt).T
-    final = final - final.min(axis=0)
+    final = final - col_min(final)
     final.setflags(write=False)  # fresh arrays: frozen in place, no copy
     flat.setflags(write=False)
     return AlignedObject(points=final, colors=cloud.colors, boundary=cloud.boundary, need_to_flip=flip,

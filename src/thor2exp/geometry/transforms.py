@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+from ._fast import col_min
+
 __all__ = [
     "CAM1",
     "CAM2",
@@ -58,7 +60,7 @@ def translate_to_origin(rows: np.ndarray, n_measure: int | None = None) -> np.nd
     compat bug (§4.1 step 5) passes ``len(rows) - 2`` after the markers were dropped.
     """
     n = len(rows) - 2 if n_measure is None else n_measure
-    return rows - rows[:n].min(axis=0)
+    return rows - col_min(rows[:n])
 
 
 def append_markers(points: np.ndarray) -> np.ndarray:
