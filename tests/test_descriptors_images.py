@@ -72,7 +72,7 @@ def test_agreement_with_persim_on_generic_diagrams(rng, grid, shape):
 def test_gudhi_backend_agreement_is_approximate(rng):
     """gudhi evaluates the Gaussian at pixel centres (× pixel area) instead of integrating it.
 
-    Measured on 94 slices of random boxes (docs/deviations/descriptors.md): correlation ≥ 0.996, max |diff|
+    Measured on 94 slices of random boxes (docs/DEVIATIONS.md): correlation ≥ 0.996, max |diff|
     ≤ 13.4 % of the image maximum, total mass within 0.13 %. The thresholds below leave margin.
     """
     pytest.importorskip("gudhi")

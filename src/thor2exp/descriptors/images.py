@@ -63,7 +63,7 @@ def persistence_images(diagrams: Sequence[np.ndarray], grid: ImageGrid) -> np.nd
         :class:`ImageGrid`; ``grid.backend`` picks the implementation: ``"table"`` (exact, separable, default),
         ``"persim"`` (persim.PersistenceImager with the same settings, one call per diagram: the oracle) or
         ``"gudhi"`` (gudhi.representations.PersistenceImage, Gaussian *evaluated* at pixel centres and multiplied
-        by the pixel area: approximate, see docs/deviations/descriptors.md).
+        by the pixel area: approximate, see docs/DEVIATIONS.md).
 
     Returns
     -------

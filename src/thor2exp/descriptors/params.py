@@ -106,7 +106,7 @@ class ImageGrid:
     pixel, weighted by the pair's persistence. ``backend``: ``"table"`` (the separable, exact implementation,
     default), ``"persim"`` (persim's PersistenceImager, the oracle; slow) or ``"gudhi"`` (gudhi's
     PersistenceImage evaluated at the pixel centres × pixel area; an approximation, see
-    docs/deviations/descriptors.md).
+    docs/DEVIATIONS.md).
     """
 
     birth_range: tuple[float, float] = (-0.025, 0.775)
@@ -162,7 +162,7 @@ class Tops2Params:
     * ``strip_width`` σ2 (scaled units): the strip grid is ``np.arange(column_start, column_stop, strip_width)``
       of the diagram params, with the same ceiling rule as the diagram columns on the same rounded x. 0.025
       (default) → n_s_max = 31 and strip j ↔ the diagram pair with birth B[j]; 0.05 → 16; 0.1 → 8 (the x in
-      (0.7, 0.75] then fall into the last strip, see docs/deviations/descriptors.md).
+      (0.7, 0.75] then fall into the last strip, see docs/DEVIATIONS.md).
     * ``placement``: ``"absolute"`` (row j of C^i = strip j, A11) or ``"left"`` (rows shifted so that the slice's
       first occupied strip is row 0).
     * ``phi_norm``: ``"none"`` (literal point counts, the paper), ``"slice_fraction"`` (C^i divided by the slice's

@@ -14,7 +14,7 @@ Training path, one synthetic view::
 
 The one-call API over all of this is :mod:`thor2exp.describe`. Degenerate objects raise
 :class:`~thor2exp.errors.ObjectSkip` subclasses; see ``docs/descriptors.md`` and
-``docs/deviations/geometry.md``.
+``docs/DEVIATIONS.md``.
 """
 
 from .cloud import (

@@ -58,7 +58,7 @@ class CloudParams:
       view normalisation needs a 3-D point set).
     * ``min_interior_points``: fewer surviving non-boundary points raise ``TooFewPoints`` (1: an object made
       of its contour pixels only has no surface to describe; THOR would go on with them, see
-      docs/deviations/geometry.md).
+      docs/DEVIATIONS.md).
     """
 
     depth_min_m: float = 0.26

@@ -8,7 +8,7 @@ One **frame** = 3-8 objects of the video's category resting on a textured table 
 floor, seen by a RealSense-like camera looking down at the table from 0.8-1.4 m, lit by the video's light, with the
 depth passed through the sensor model (:mod:`thor2exp.render.sensor`). Each frame of a video is an independent
 arrangement of the video's object set (a real UW-IS video is a moving camera around one static arrangement; here
-every frame is controlled and resumable on its own; docs/deviations/scenes.md).
+every frame is controlled and resumable on its own; docs/DEVIATIONS.md).
 
 **Occlusion.** The visible fraction of an object = its pixels in the scene's instance map / its pixels when it is
 rendered alone from the same camera (so image truncation never counts: every object must lie inside the frame).
