@@ -139,8 +139,10 @@ def test_describe_cloud_failures(rng):
     with pytest.raises(ExtentOverflow):
         describe_cloud(_cloud(_posed(rng, (0.5, 0.1, 0.05))))  # 1.25 scaled units: longer than the 0.75 columns
     plate = np.c_[rng.uniform(-0.1, 0.1, (300, 2)), np.full(300, 1.0)]
+    assert describe_cloud(_cloud(plate)).n_layers >= 1  # planar: the OBB comes from the 2-D hull
+    stick = np.c_[np.linspace(-0.1, 0.1, 300), np.zeros(300), np.full(300, 1.0)]
     with pytest.raises(DegenerateGeometry):
-        describe_cloud(_cloud(plate))
+        describe_cloud(_cloud(stick))
     with pytest.raises(TooFewPoints):
         describe_cloud(_cloud(plate[:3]))
     with pytest.raises(FrameInputError):

@@ -77,7 +77,11 @@ def test_obb_fixed_matches_open3d_axes(rng):
         obb_axes(pts[:3])
     plate = np.c_[rng.uniform(size=(50, 2)), np.zeros(50)]
     with pytest.raises(DegenerateGeometry):
-        obb_axes(plate)
+        obb_axes(plate, "open3d")          # Open3D's OBB fails on coplanar points (compat mode keeps that)
+    assert abs(obb_axes(plate)[2, 2]) == pytest.approx(1.0)   # fixed mode: 2-D hull, the normal becomes z
+    stick = np.outer(rng.uniform(size=50), [0.3, 0.2, 0.1])
+    with pytest.raises(DegenerateGeometry):
+        obb_axes(stick)
 
 
 @pytest.mark.parametrize("angle", [0.0, 17.0, 45.0, 79.7, 100.3, 135.0, 170.0])
@@ -296,3 +300,24 @@ def test_col_min_max_bit_identical(rng):
             assert mine.dtype == ref.dtype and mine.shape == ref.shape and mine.tobytes() == ref.tobytes()
     b = np.array([[1.0, np.nan], [0.0, 2.0]])
     assert np.array_equal(col_min(b), b.min(axis=0), equal_nan=True)
+
+
+def test_planar_clouds_get_a_2d_hull_obb(rng):
+    """A box face seen head-on is exactly planar in metric data: the OBB comes from its 2-D hull, not a skip."""
+    from thor2exp.errors import DegenerateGeometry
+    from thor2exp.geometry import obb_axes
+
+    xs, ys = np.meshgrid(np.linspace(0, 0.3, 31), np.linspace(0, 0.1, 11))
+    flat = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], 1)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.linalg.det(q))
+    pts = flat @ q.T + rng.normal(size=3)
+    r = obb_axes(pts)
+    np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
+    assert abs(np.linalg.det(r) - 1) < 1e-12
+    aligned = (pts - pts.mean(0)) @ r
+    ext = aligned.max(0) - aligned.min(0)
+    np.testing.assert_allclose(ext, [0.3, 0.1, 0.0], atol=1e-9)  # long side -> x, short -> y, normal -> z
+    line = np.outer(np.linspace(0, 1, 20), [1.0, 2.0, 3.0])
+    with pytest.raises(DegenerateGeometry):
+        obb_axes(line)

@@ -132,7 +132,11 @@ def obb_axes(points: np.ndarray, mode: str = "fixed") -> np.ndarray:
 
     ``points``: (N, 3) float64 object rows. ``mode="fixed"``: own implementation (det = +1, deterministic
     signs); ``"open3d"``: Open3D's ``OrientedBoundingBox.create_from_points(points).R`` (compat).
-    Raises ``TooFewPoints`` (< 4 points) or ``DegenerateGeometry`` (coplanar / collinear points).
+
+    A planar cloud (a box face seen head-on in metric synthetic data) has no 3-D hull; in fixed mode its hull is
+    the 2-D convex polygon in its own plane (the plane of the two leading principal axes), whose vertices then
+    enter the covariance as usual. Raises ``TooFewPoints`` (< 4 points) or ``DegenerateGeometry`` (collinear
+    points; in ``"open3d"`` mode also coplanar ones, as Open3D itself fails there).
     """
     if len(points) < 4:
         raise TooFewPoints(f"the convex hull needs >= 4 points, got {len(points)}")
@@ -147,11 +151,13 @@ def obb_axes(points: np.ndarray, mode: str = "fixed") -> np.ndarray:
     from scipy.spatial import ConvexHull, QhullError
 
     try:
-        hull = ConvexHull(points)
+        vertices = ConvexHull(points).vertices
     except QhullError as e:
-        raise DegenerateGeometry(f"convex hull failed (coplanar or collinear points): "
-                                 f"{str(e).strip().splitlines()[0][:160]}") from None
-    v = points[hull.vertices]
+        vertices = _planar_hull_vertices(points)
+        if vertices is None:
+            raise DegenerateGeometry(f"convex hull failed (collinear points): "
+                                     f"{str(e).strip().splitlines()[0][:160]}") from None
+    v = points[vertices]
     d = v - v.mean(axis=0)
     cov = d.T @ d / len(v)
     w, u = np.linalg.eigh(cov)
@@ -162,6 +168,23 @@ def obb_axes(points: np.ndarray, mode: str = "fixed") -> np.ndarray:
             u[:, j] = -u[:, j]
     u[:, 2] = np.cross(u[:, 0], u[:, 1])
     return u
+
+
+def _planar_hull_vertices(points: np.ndarray) -> np.ndarray | None:
+    """Indices of the 2-D convex-hull vertices of (nearly) coplanar points, or None when they are collinear.
+
+    The points are expressed in their two leading principal directions and hulled there (Qhull in 2-D).
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    d = points - points.mean(axis=0)
+    w, u = np.linalg.eigh(d.T @ d)
+    if w[-1] <= 0 or w[-2] <= 1e-12 * w[-1]:
+        return None
+    try:
+        return ConvexHull(d @ u[:, [2, 1]]).vertices
+    except QhullError:
+        return None
 
 
 def digitize_uniform(x: np.ndarray, grid: np.ndarray, right: bool = False) -> np.ndarray:
