@@ -26,7 +26,7 @@ BOXES = (("red_box", (0.10, 0.06, 0.04), (200, 30, 30)),
          ("green_bar", (0.14, 0.03, 0.03), (40, 190, 60)))
 AZIMUTHS = tuple(range(0, 360, 45))
 POLARS = (40, 60, 90, 120, 140)
-#: b = 90 with a multiple of 90° sees exactly one flat face: those views are skipped (degenerate geometry)
+#: These views get a corrupt depth file: each is skipped and counted as corrupt_input (the stage is not strict).
 SKIPPED_VIEWS = {(a, 90) for a in (0, 90, 180, 270)}
 
 
@@ -35,6 +35,9 @@ def synth(tmp_path_factory):
     """A 3-object view library and its prepared TOPS cache (shared by the tests of this module)."""
     root = tmp_path_factory.mktemp("synth")
     make_synthetic_library(root / "lib", objects=BOXES, azimuths=AZIMUTHS, polars=POLARS, size=(120, 90))
+    for name, _, _ in BOXES:
+        for a, b in SKIPPED_VIEWS:
+            (root / "lib" / "views" / name / f"p{b:03d}" / f"a{a:03d}_depth.png").write_bytes(b"not a png")
     dm = SyntheticLibraryDataModule(str(root / "lib"), str(root / "cache"), view_set="front", layers=3)
     dm.prepare_data()
     return {"root": root, "lib": root / "lib", "cache": root / "cache", "report": dm.prepare_report}
@@ -56,7 +59,7 @@ def test_prepare_counts_descriptors_and_skips(synth):
     n_views = len(BOXES) * len(AZIMUTHS) * len(POLARS)
     skipped = len(BOXES) * len(SKIPPED_VIEWS)
     assert r.complete and r.units_total == len(BOXES) * len(POLARS)
-    assert r.skips.total == skipped and r.skips.by_reason == {"degenerate_geometry": skipped}
+    assert r.skips.total == skipped and r.skips.by_reason == {"corrupt_input": skipped}
     assert r.n_records == 4 * (n_views - skipped)
     extras = cache.open_entry(r.path).extras()
     excluded = [(x["azimuth"], x["polar"]) for e in extras for x in e["excluded"]]

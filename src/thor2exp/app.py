@@ -111,9 +111,9 @@ def _report(s: Mapping[str, Any]) -> str:
         "",
         "=== thor2-main summary ===",
         f"colour network     {cn['n_regions']} regions, {cn['n_edges']} edges, "
-        f"coverage {100 * float(cn['coverage']):.2f} % of 256^3",
-        f"training views     {tv['descriptors']} descriptors (views x flips), skipped {skipped(tv)}",
-        f"scene objects      {sc['descriptors']} descriptors, skipped {skipped(sc)}",
+        f"coverage {100 * float(cn['coverage']):.4f} % of 256^3",
+        f"training views     {tv['descriptors']} descriptors (views x 4 flips), skipped views {skipped(tv)}",
+        f"scene objects      {sc['descriptors']} descriptors, skipped objects {skipped(sc)}",
         f"run folder         {s['outputs']['run_dir']}",
         f"data / cache       {s['outputs']['data_root']}  /  {s['outputs']['cache_dir']}",
         "seconds            " + ", ".join(f"{k}={v:.1f}" for k, v in s["seconds"].items()),

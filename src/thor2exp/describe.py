@@ -40,6 +40,7 @@ from .geometry import (
 from .geometry._checks import FrameInputError, check_frame
 
 __all__ = [
+    "DESCRIBE_VERSION",
     "DescribeParams",
     "ObjectDescriptor",
     "FrameResult",
@@ -48,6 +49,12 @@ __all__ = [
     "describe_synthetic_view",
     "canonical_order",
 ]
+
+
+#: Version of what this module computes for given parameters. Bump it whenever a code change alters any
+#: descriptor, view fact or skip for the same inputs and parameters: it enters the descriptor cache keys, so
+#: entries computed by older code are not reused. 2: planar clouds get a 2-D-hull OBB instead of a skip.
+DESCRIBE_VERSION = 2
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..describe import DESCRIBE_VERSION
 from ..config import to_plain
 from ..errors import ConfigError, CorruptInput, ObjectSkip, SkipCounter
 from .cache import KeyInputs, UnitResult
@@ -117,7 +118,7 @@ class SyntheticDescriptorStage(_LazyStage):
     """
 
     name = "synthetic_views"
-    version = 1
+    version = 100 + DESCRIBE_VERSION  # the stage's own format (1) and the describe code's version
 
     def __init__(self, root: str | Path, describe: Any, colornet: Any = None, colornet_dir: str | Path | None = None,
                  objects: Sequence[str] | None = None, view_set: str = "all", strict: bool = False,
@@ -252,7 +253,7 @@ class FrameDescriptorStage(_LazyStage):
     """
 
     name = "frames"
-    version = 1
+    version = 100 + DESCRIBE_VERSION  # the stage's own format (1) and the describe code's version
 
     def __init__(self, dataset: Mapping[str, Any], describe: Any, colornet: Any = None,
                  colornet_dir: str | Path | None = None, strict: bool = False, frames_per_unit: int | None = 64):
