@@ -53,16 +53,28 @@ def atomic_write_bytes(path: Path, data: bytes, unchanged_ok: bool = False) -> b
     if unchanged_ok and path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = write_temp_beside(path, data)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return True
+
+
+def write_temp_beside(path: Path, data: bytes) -> Path:
+    """Write ``data`` to a new hidden temporary file in ``path``'s folder (mode 0644) and return its path; the
+    caller ``os.replace``-s it onto ``path`` (several at once for all-or-nothing groups of files)."""
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return True
+    return Path(tmp)
 
 
 def atomic_write_text(path: Path, text: str, unchanged_ok: bool = False) -> bool:
@@ -72,13 +84,9 @@ def atomic_write_text(path: Path, text: str, unchanged_ok: bool = False) -> bool
 
 def write_run_info(run_dir: Path, config: Mapping[str, Any] | Any, extra: Mapping[str, Any] | None = None) -> Path:
     """Write ``run_info.json`` (config, versions, git, command line, time) into ``run_dir``; returns its path."""
-    try:
-        from omegaconf import DictConfig, OmegaConf
+    from .config import to_plain
 
-        if isinstance(config, DictConfig):
-            config = OmegaConf.to_container(config, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
+    config = to_plain(config)
     info = {
         "created": datetime.now(timezone.utc).isoformat(),
         "argv": sys.argv,

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..config import build_params
+from ..config import build_params, to_plain
 from ..errors import ConfigError, require_keys
 from ..runinfo import atomic_write_text, write_run_info
 from .network import ColorNetwork, ColorNetworkParams, Progress, get_or_build, params_key
@@ -46,9 +46,7 @@ def run_colornet(cfg: Mapping[str, Any] | Any, run_dir: str | Path) -> dict[str,
 
     Returns the summary dict (also written to ``summary.json``).
     """
-    from omegaconf import DictConfig, OmegaConf
-
-    plain = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    plain = dict(to_plain(cfg))
     plain = {k: v for k, v in plain.items() if k != "hydra"}
     require_keys(plain, APP_KEYS, "colornet_app")
     params = build_params(ColorNetworkParams, plain.get("colornet"), "colornet")

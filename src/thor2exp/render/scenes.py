@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,7 +42,7 @@ from ..config import params_to_dict
 from ..errors import ConfigError, Thor2Error
 from ..hashing import stable_hash
 from ..data.uwis import CATEGORIES, ENVIRONMENTS, OCCLUSION_NAMES, UWIS_VIDEO_CELLS
-from ..runinfo import atomic_write_text
+from ..runinfo import atomic_write_text, write_temp_beside
 from .mesh import ObjectSpec, TexturedMesh, transform_points
 from .raycast import Camera, Light, Renderer, colour_temperature_rgb, look_at
 from .sensor import SensorParams, apply_sensor, depth_to_millimetres
@@ -1011,10 +1010,8 @@ def write_uwis_frame(images_dir: Path, fid: str, rgb: np.ndarray, depth_mm: np.n
     tmps: list[tuple[str, str]] = []
     try:
         for suffix, data in payload:
-            fd, tmp = tempfile.mkstemp(dir=images_dir, prefix=f".{fid}_{suffix}.", suffix=".tmp")
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            tmps.append((tmp, str(images_dir / f"{fid}_{suffix}")))
+            final = images_dir / f"{fid}_{suffix}"
+            tmps.append((str(write_temp_beside(final, data)), str(final)))
         for tmp, final in tmps:
             os.replace(tmp, final)
     finally:
