@@ -98,6 +98,28 @@ def thor_pairs(layer: np.ndarray, col: np.ndarray, y: np.ndarray, n_layers: int,
     return cells // n_cols, birth, death
 
 
+def thor_pairs_keys(key: np.ndarray, ky: np.ndarray, f: float, n_layers: int,
+                    columns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`thor_pairs` with y = ``ky / f`` given as rounding integers ``ky`` (``slicing.round_keys``) and the
+    cell ``key = layer * n_columns + col`` of each point.
+
+    The per-column extrema are taken over the integers and divided afterwards, which gives the same floats
+    (x -> x / f is monotonic, so min(ky / f) = min(ky) / f). Returns (pair_layer, pair_column, birth, death):
+    ``thor_pairs``' arrays, bit for bit, plus each pair's column index (birth = columns[pair_column]).
+    """
+    n_cols = columns.shape[0]
+    n_cells = n_layers * n_cols
+    kmin = np.full(n_cells, np.inf)
+    kmax = np.full(n_cells, -np.inf)
+    np.minimum.at(kmin, key, ky)
+    np.maximum.at(kmax, key, ky)
+    cells = np.flatnonzero(kmax >= kmin)
+    pair_col = cells % n_cols
+    birth = columns[pair_col]
+    death = birth + (kmax[cells] / f - kmin[cells] / f)
+    return cells // n_cols, pair_col, birth, death
+
+
 def filter_pairs(pair_layer: np.ndarray, birth: np.ndarray, death: np.ndarray, n_layers: int,
                  params: DiagramParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """THOR's test-time filter on all slices' pairs: keep death − birth ≤ max_persistence (spec §4.3).

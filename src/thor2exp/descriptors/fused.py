@@ -6,12 +6,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .diagrams import filter_pairs, ph0_diagrams, split_pairs, thor_pairs
-from .images import persistence_images
-from .params import DescriptorParams
-from .slicing import check_points, column_index, slice_cloud
+from .diagrams import filter_pairs, ph0_diagrams, split_pairs, thor_pairs, thor_pairs_keys
+from .images import column_pair_images, persistence_images
+from .params import DescriptorParams, strip_grid
+from .slicing import _layers, check_points, column_index, lattice_column_index, round_keys, slice_cloud
 from .tops import tops_vector
-from .tops2 import Palette, check_colors, color_embeddings, strips_for, tops2_vector
+from .tops2 import (Palette, check_colors, color_embeddings, color_embeddings_cells, strip_index, strips_for,
+                    tops2_vector)
 
 
 @dataclass(frozen=True)
@@ -79,8 +80,10 @@ def compute_descriptors(points: np.ndarray, colors: np.ndarray | None, palette: 
         if colors is None:
             raise ValueError("a palette was given without colors; pass the (N, 3) uint8 colours of the points.")
         colors = check_colors(colors, pts.shape[0])
-    s = slice_cloud(pts, params.slices)
     dp = params.diagrams
+    if dp.construction == "thor" and params.image.backend == "table":
+        return _thor_table(pts, colors if want_tops2 else None, palette, params, test_time)
+    s = slice_cloud(pts, params.slices)
     columns = dp.columns()
     col = column_index(s.x, columns)
     n_layers = s.n_layers
@@ -102,4 +105,47 @@ def compute_descriptors(points: np.ndarray, colors: np.ndarray | None, palette: 
     if want_tops2:
         strip = strips_for(s.x, col, params)
         embeddings = color_embeddings(s.layer, strip, colors, palette, n_keep, params.n_strips(), params.tops2)
+    return Descriptors(images=images, embeddings=embeddings, n_layers=n_layers)
+
+
+def _thor_table(pts: np.ndarray, colors: np.ndarray | None, palette: Palette | None, params: DescriptorParams,
+                test_time: bool) -> Descriptors:
+    """The default path (THOR's column pairs, table-driven images), bit for bit the generic one above.
+
+    x and y are kept as their rounding integers (``np.round(v, d)`` = ``rint(v·10^d) / 10^d``): the column of
+    each x is looked up per distinct integer (:func:`lattice_column_index`), the per-column y extrema are taken
+    over the integers and divided afterwards (:func:`thor_pairs_keys`), the rounded floats themselves are only
+    formed where a non-default strip width needs them; the images are built from the pairs directly
+    (:func:`column_pair_images`: no per-slice split and re-concatenation).
+    """
+    sp, dp = params.slices, params.diagrams
+    f = 10.0 ** sp.xy_decimals
+    kx = round_keys(pts[:, 0], sp.xy_decimals)
+    layer, levels = _layers(pts[:, 2], sp.z_decimals)
+    n_layers = int(levels.shape[0])
+    n_keep = n_layers if params.max_layers is None else min(n_layers, params.max_layers)
+    columns = dp.columns()
+    col = lattice_column_index(kx, f, columns)
+    ky = round_keys(pts[:, 1], sp.xy_decimals)
+    key = layer * columns.shape[0]  # the (slice, column) cell of each point
+    key += col
+    pl, pc, birth, death = thor_pairs_keys(key, ky, f, n_layers, columns)
+    if test_time:
+        keep = (death - birth) <= dp.max_persistence
+        if not keep.all():
+            filter_pairs(pl, birth, death, n_layers, dp)  # raises EmptyDiagram where a slice lost every pair
+            pl, pc, birth, death = pl[keep], pc[keep], birth[keep], death[keep]
+    if n_keep < n_layers:
+        k = int(np.searchsorted(pl, n_keep))  # pairs are sorted by slice
+        pl, pc, birth, death = pl[:k], pc[:k], birth[:k], death[:k]
+    images = column_pair_images(pl, pc, birth, death, n_keep, columns, params.image)
+
+    embeddings = None
+    if palette is not None:
+        if params.tops2.strip_width == dp.column_width:  # strip = column (the same grid): cell = key
+            embeddings = color_embeddings_cells(layer, key, colors, palette, n_keep, columns.shape[0], params.tops2,
+                                                all_kept=n_keep == n_layers)
+        else:
+            strip = strip_index(kx / f, strip_grid(dp, params.tops2))
+            embeddings = color_embeddings(layer, strip, colors, palette, n_keep, params.n_strips(), params.tops2)
     return Descriptors(images=images, embeddings=embeddings, n_layers=n_layers)

@@ -97,14 +97,22 @@ def _layers(z: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndarray]:
     and the same ties as the rounded floats, so the layers are the ranks of the distinct k (O(N) by bincount).
     """
     f = 10.0 ** decimals
-    k = np.rint(z * f)
+    k = np.multiply(z, f)
+    np.rint(k, out=k)
     kmin = k.min()
     span = k.max() - kmin + 1
     if span <= _MAX_DENSE_LEVELS:
-        ki = (k - kmin).astype(np.int64)
+        if abs(kmin) < 2.0 ** 52:  # exact integers: k - kmin as int64 = k as int64 - int(kmin)
+            ki = k.astype(np.int64)
+            if kmin != 0:
+                ki -= int(kmin)
+        else:
+            ki = (k - kmin).astype(np.int64)
         present = np.bincount(ki, minlength=int(span)) > 0
-        rank = np.cumsum(present) - 1
-        layer = rank[ki]
+        if present.all():  # no empty level in between: the rank of each k is k - kmin itself
+            layer = ki
+        else:
+            layer = (np.cumsum(present) - 1)[ki]
         levels = (np.flatnonzero(present) + kmin) / f
     else:
         uk, layer = np.unique(k, return_inverse=True)
@@ -165,3 +173,42 @@ def ceil_index(x: np.ndarray, grid: np.ndarray) -> np.ndarray:
             return j
         j = j - down + up
     return np.searchsorted(grid, x, side="left").astype(np.int64)  # non-uniform grid: exact fallback
+
+
+# ---- the fused fast path: rounding integers instead of rounded floats ----------------------------------------------
+
+# Above this many distinct rounded x values the lattice table gives way to column_index on the rounded floats.
+_MAX_LATTICE = 1 << 16
+
+
+def round_keys(v: np.ndarray, decimals: int) -> np.ndarray:
+    """``rint(v * 10**decimals)``, new (N,) float64: the integers that ``np.round(v, decimals)`` divides by
+    ``10**decimals`` (NumPy rounds as multiply, rint, true_divide by the exact power of ten, decimals <= 8), so
+    ``round_keys(v, d) / 10.0**d`` equals ``np.round(v, d)`` bit for bit."""
+    k = np.multiply(v, 10.0 ** decimals)
+    np.rint(k, out=k)
+    return k
+
+
+def lattice_column_index(k: np.ndarray, f: float, columns: np.ndarray) -> np.ndarray:
+    """``column_index(k / f, columns)`` for rounding integers ``k`` (:func:`round_keys`), bit for bit.
+
+    The rounded x = ``k / f`` takes one value per distinct integer in [min k, max k], so the ceiling bins are
+    looked up in a table built with ``np.searchsorted`` on those few values (exactly ``column_index``'s
+    answer, including the ulp-offset grid elements); the table is monotonic, so its last entry is the largest
+    index (the ExtentOverflow test) and its last value ``np.max(x)``. (N,) int64.
+    """
+    lo = k.min()
+    hi = k.max()
+    if not (hi - lo < _MAX_LATTICE and abs(lo) < 2.0 ** 52):  # a wildly spread cloud: the generic path
+        return column_index(k / f, columns)
+    values = np.arange(lo, hi + 1.0) / f  # exact integers, divided as np.round divides
+    table = np.searchsorted(columns, values, side="left")
+    if table[-1] >= columns.shape[0]:
+        raise ExtentOverflow(
+            "object extends beyond the last diagram column after alignment",
+            max_x=float(values[-1]), last_column=float(columns[-1]))
+    ki = k.astype(np.intp)
+    if lo != 0:
+        ki -= int(lo)
+    return table.take(ki)

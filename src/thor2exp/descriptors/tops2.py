@@ -79,31 +79,43 @@ def palette_arrays(palette: Palette) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _strip_rows(layer: np.ndarray, strip: np.ndarray, colors: np.ndarray, palette: Palette, n_layers: int,
-                n_strips: int, right: np.ndarray | None, params: Tops2Params) -> np.ndarray:
+                n_strips: int, right: np.ndarray | None, params: Tops2Params, cell: np.ndarray | None = None,
+                set_phi: np.ndarray | None = None, all_kept: bool = False) -> np.ndarray:
     """Σ over each (slice, strip) cell of the points' φ rows, times ``right`` when given, normalised and placed.
 
     Returns (n_layers, n_strips, k) float64 with k = n_c (``right`` None: the colour matrices C^i) or
     k = right.shape[1] (C^i · right). Row scaling (phi_norm) and row shifts (placement) commute with the right
     product, so C Δ is formed as counts · (φ_sets · Δ) when there are fewer present colour sets than cells.
+    ``cell`` (optional) is ``layer * n_strips + strip`` when the caller has it already, ``set_phi`` the checked
+    ``palette_arrays(palette)[1]``; ``all_kept`` tells that every layer is < n_layers (no filtering needed).
     """
-    _, set_phi = palette_arrays(palette)
-    keep = layer < n_layers
-    if not keep.all():
-        layer, strip, colors = layer[keep], strip[keep], colors[keep]
+    if set_phi is None:
+        _, set_phi = palette_arrays(palette)
+    n_sets = set_phi.shape[0]
+    keep = None if all_kept else layer < n_layers
+    if keep is not None and not keep.all():
+        layer, colors = layer[keep], colors[keep]
+        if cell is None:
+            strip = strip[keep]
+        else:
+            cell = cell[keep]
     n_cells = n_layers * n_strips
-    cell = layer * n_strips + strip
+    if cell is None:
+        cell = layer * n_strips + strip
     ids = np.asarray(palette.set_ids(colors))
     if ids.shape != (cell.shape[0],) or not np.issubdtype(ids.dtype, np.integer):
         raise ValueError(f"palette.set_ids must return ({cell.shape[0]},) integers, got {ids.shape} {ids.dtype}.")
-    ids = ids.astype(np.int64, copy=False)
-    if ids.size and (ids.min() < 0 or ids.max() >= set_phi.shape[0]):
-        raise ValueError(f"palette.set_ids returned ids outside [0, {set_phi.shape[0]}).")
-    present = np.flatnonzero(np.bincount(ids, minlength=set_phi.shape[0]))
+    ids = ids.astype(np.intp)  # as int64 before (huge uint64 ids become negative); one conversion for all uses
+    if ids.size and (ids.min() < 0 or ids.max() >= n_sets):
+        raise ValueError(f"palette.set_ids returned ids outside [0, {n_sets}).")
+    present = np.flatnonzero(np.bincount(ids, minlength=n_sets))
     n_u = present.size
     if n_cells * n_u <= _MAX_COUNT_CELLS:
-        remap = np.zeros(set_phi.shape[0], dtype=np.int64)
+        remap = np.zeros(n_sets, dtype=np.int64)
         remap[present] = np.arange(n_u)
-        counts = np.bincount(cell * n_u + remap[ids], minlength=n_cells * n_u).reshape(n_cells, n_u)
+        key = remap.take(ids)
+        key += cell * n_u
+        counts = np.bincount(key, minlength=n_cells * n_u).reshape(n_cells, n_u)
         counts = counts.astype(np.float64)
         phi_u = set_phi[present]
         if right is None:
@@ -163,8 +175,18 @@ def color_embeddings(layer: np.ndarray, strip: np.ndarray, colors: np.ndarray, p
     Same arguments as :func:`color_matrices`; equal to ``embeddings_from_matrices(color_matrices(...), Δ)`` up
     to rounding (the product is associated in the cheaper order).
     """
-    delta, _ = palette_arrays(palette)
-    m = _strip_rows(layer, strip, colors, palette, n_layers, n_strips, delta, params)
+    delta, set_phi = palette_arrays(palette)
+    m = _strip_rows(layer, strip, colors, palette, n_layers, n_strips, delta, params, set_phi=set_phi)
+    return np.ascontiguousarray(np.swapaxes(m, 1, 2))
+
+
+def color_embeddings_cells(layer: np.ndarray, cell: np.ndarray, colors: np.ndarray, palette: Palette,
+                           n_layers: int, n_strips: int, params: Tops2Params, all_kept: bool = False) -> np.ndarray:
+    """:func:`color_embeddings` given ``cell = layer * n_strips + strip`` instead of the strips (same result);
+    ``all_kept``: every layer is known to be < n_layers."""
+    delta, set_phi = palette_arrays(palette)
+    m = _strip_rows(layer, None, colors, palette, n_layers, n_strips, delta, params, cell=cell, set_phi=set_phi,
+                    all_kept=all_kept)
     return np.ascontiguousarray(np.swapaxes(m, 1, 2))
 
 
