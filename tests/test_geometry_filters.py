@@ -142,3 +142,131 @@ def test_voxel_dense_and_sorted_key_paths_agree(rng, monkeypatch):
     ref = voxel_down_sample(pts, 0.004, cols)
     for a, b in zip(dense, ref):
         assert a.tobytes() == b.tobytes()
+
+
+# -- exact fast paths of the radius filter and of the voxel averages (bit-identity / brute force) ----------------
+
+def _brute_counts(pts, radius):
+    """Neighbour counts with nanoflann's expression ((dx*dx + dy*dy) + dz*dz < r*r), self included."""
+    r2 = radius * radius
+    out = np.empty(len(pts), dtype=np.int64)
+    for s in range(0, len(pts), 256):
+        d = pts[None, :, :] - pts[s:s + 256, None, :]
+        out[s:s + 256] = (((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2]) < r2).sum(1)
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_radius_filter_subcell_and_shell_paths_equal_brute_force(seed, monkeypatch):
+    # Thresholds around the typical counts leave many points undecided by the cell bounds: the sub-cell bounds
+    # and the exact shell counts then decide them; the result must equal the brute-force strict count.
+    import thor2exp.geometry.filters as filters
+
+    calls = []
+    shell = filters._shell_counts
+    monkeypatch.setattr(filters, "_shell_counts", lambda *a: calls.append(len(a[4])) or shell(*a))
+    rng = np.random.default_rng(seed)
+    pts = _surface_cloud(rng, n_outliers=200)
+    counts = _brute_counts(pts, 0.05)
+    for nb in (int(np.percentile(counts, 10)), int(np.median(counts)), int(np.percentile(counts, 90))):
+        np.testing.assert_array_equal(radius_outlier_mask(pts, nb, 0.05), counts > nb)
+        np.testing.assert_array_equal(
+            filters.radius_keep_columns(pts[:, 0], pts[:, 1], pts[:, 2], nb, 0.05), counts > nb)
+    assert sum(calls) > 0  # the shell pass ran
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.02, 0.3), st.sampled_from([1, 2, 4, 8]))
+def test_radius_filter_quantised_clouds_equal_brute_force(seed, radius, q):
+    # Coordinates on a coarse binary grid (multiples of 2^-q of the radius scale) put many pairs at exactly the
+    # radius, on cell and sub-cell boundaries: the strict test must still match the brute force.
+    rng = np.random.default_rng(seed)
+    pts = np.round(rng.uniform(0, 1, (400, 3)) * rng.uniform(0.1, 0.6, 3) * 16 * q) / (16 * q)
+    counts = _brute_counts(pts, radius)
+    for nb in np.unique(np.percentile(counts, [5, 50, 95]).astype(int)):
+        np.testing.assert_array_equal(radius_outlier_mask(pts, max(int(nb), 1), radius), counts > max(int(nb), 1))
+
+
+def test_subcell_stencils_are_sound(rng):
+    # Inner cells of a sub-cell hold only points strictly within k cells of any point of the sub-cell; cells
+    # outside inner + shell only points strictly farther (checked on random and on exact boundary positions).
+    from thor2exp.geometry.filters import _CELLS_PER_RADIUS as k, _SUBCELLS as s, _subcell_stencils
+
+    gx, gy, inner, shell = _subcell_stencils(k, s)
+    n = 400_000
+    p = np.concatenate([rng.uniform(0, 1, (n, 3)), rng.integers(0, 4 * s, (n, 3)) / (4 * s)])
+    q = p + np.concatenate([rng.uniform(-(k + 1.5), k + 1.5, (n, 3)), rng.integers(-(k + 2) * 4 * s,
+                                                                                  (k + 2) * 4 * s, (n, 3)) / (4 * s)])
+    sig = (np.minimum(np.floor(p * s), s - 1).astype(int) * [s * s, s, 1]).sum(1)
+    cell = np.floor(q).astype(int)
+    dist2 = ((q - p) ** 2).sum(1)
+
+    def member(st):  # per sample: is its cell in the stencil of its sub-cell? (via a dense (s^3, nd^3) table)
+        nd = 2 * k + 3
+        table = np.zeros((s ** 3, nd, nd, nd), dtype=np.int64)
+        col, zlo, zhi = st
+        for dz in range(-(k + 1), k + 2):
+            sg, j = np.nonzero((zlo <= dz) & (dz <= zhi))
+            np.add.at(table, (sg, gx[col[sg, j]] + k + 1, gy[col[sg, j]] + k + 1, dz + k + 1), 1)
+        assert table.max() <= 1  # disjoint z-ranges
+        inside = (np.abs(cell) <= k + 1).all(1)
+        c = np.clip(cell + k + 1, 0, nd - 1)
+        return inside & (table[sig, c[:, 0], c[:, 1], c[:, 2]] == 1)
+
+    a, b = member(inner), member(shell)
+    assert not (a & b).any()
+    assert (dist2[a] < k * k).all()
+    assert (dist2[~a & ~b] > k * k).all()
+    assert a.any() and b.any() and (~a & ~b).any()
+
+
+def test_radius_filter_sparse_grid_fallback_equals_brute_force(rng, monkeypatch):
+    import thor2exp.geometry.filters as filters
+
+    pts = _surface_cloud(rng)
+    counts = _brute_counts(pts, 0.05)
+    monkeypatch.setattr(filters, "_MAX_DENSE_CELLS", 0)  # force the k-d tree path
+    for nb in (int(np.percentile(counts, 20)), 220):
+        np.testing.assert_array_equal(radius_outlier_mask(pts, nb, 0.05), counts > nb)
+
+
+def test_voxel_packed_colour_sums_equal_per_channel_sums(rng, monkeypatch):
+    import thor2exp.geometry.filters as filters
+
+    pts = np.concatenate([rng.normal(0, 0.05, (3000, 3)), np.full((600, 3), 0.5)])  # one voxel of 600 points
+    cols = rng.integers(0, 256, (len(pts), 3)).astype(np.uint8)
+    cols[3000:] = 255
+    fast = voxel_down_sample(pts[:3000], 0.004, cols[:3000])
+    big = voxel_down_sample(pts, 0.004, cols)  # > 514 points in a voxel: the per-channel path
+    monkeypatch.setattr(filters, "_MAX_PACKED_COUNT", 0)  # force the per-channel path
+    for mine, ref in ((fast, voxel_down_sample(pts[:3000], 0.004, cols[:3000])),
+                      (big, voxel_down_sample(pts, 0.004, cols))):
+        assert mine[0].tobytes() == ref[0].tobytes() and mine[1].tobytes() == ref[1].tobytes()
+    # and the per-channel path is the plain float bincount of the colours
+    inv = np.unique(voxel_indices(pts, 0.004), axis=0, return_inverse=True)[1].reshape(-1)
+    cnt = np.bincount(inv).astype(np.float64)
+    ref_c = np.stack([np.bincount(inv, weights=cols[:, d].astype(np.float64)) / cnt for d in range(3)], 1)
+    assert big[1].tobytes() == ref_c.tobytes()
+
+
+def test_voxel_columns_equal_voxel_down_sample(rng):
+    from thor2exp.geometry.filters import voxel_columns
+
+    pts = rng.normal(0, 0.05, (2000, 3)) + 1.0
+    cols = rng.integers(0, 256, (2000, 3)).astype(np.uint8)
+    ref_p, ref_c = voxel_down_sample(pts, 0.003, cols)
+    means, counts, sums = voxel_columns(pts[:, 0].copy(), pts[:, 1].copy(), pts[:, 2].copy(), 0.003, cols)
+    assert np.stack(means, 1).tobytes() == ref_p.tobytes()
+    assert np.stack([s / counts for s in sums], 1).tobytes() == ref_c.tobytes()
+    assert voxel_down_sample(np.zeros((0, 3)), 0.0)[0].shape == (0, 3)  # empty input: no voxel check (as before)
+
+
+def test_radius_filter_blocked_evaluation_equals_brute_force(rng, monkeypatch):
+    # Tiny memory blocks: every blocked loop (cell bounds, sub-cell bounds, shell pairs) runs many iterations.
+    import thor2exp.geometry.filters as filters
+
+    pts = _surface_cloud(rng, n_outliers=100)
+    counts = _brute_counts(pts, 0.05)
+    nb = int(np.median(counts))
+    monkeypatch.setattr(filters, "_BLOCK", 700)
+    np.testing.assert_array_equal(radius_outlier_mask(pts, nb, 0.05), counts > nb)

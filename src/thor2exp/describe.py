@@ -26,6 +26,7 @@ from .errors import ConfigError, EmptyMask, ObjectSkip
 from .geometry import (
     CloudParams,
     FactsParams,
+    FrameWindow,
     ObjectCloud,
     SyntheticParams,
     ViewFacts,
@@ -33,9 +34,9 @@ from .geometry import (
     align_object,
     align_synthetic,
     instance_boxes,
-    object_cloud,
     synthetic_points,
     view_facts,
+    window_cloud,
 )
 from .geometry._checks import FrameInputError, check_frame
 
@@ -45,6 +46,7 @@ __all__ = [
     "ObjectDescriptor",
     "FrameResult",
     "describe_frame",
+    "describe_window",
     "describe_cloud",
     "describe_synthetic_view",
     "canonical_order",
@@ -166,6 +168,43 @@ def _pad(images: np.ndarray, embeddings: np.ndarray | None, max_layers: int) -> 
     return img, emb
 
 
+def _stable_argsort(x: np.ndarray) -> np.ndarray:
+    """``np.argsort(x, kind="stable")`` of a 1-D float array, the same permutation, by one integer sort.
+
+    Every value gets a coarse integer key ``floor((x - min) * 2^(c-1) / span)`` (monotone in x, equal x give equal
+    keys, -0.0 and 0.0 included) packed above its index; ``np.sort`` of the packed int64 (a SIMD sort, several
+    times faster than the stable float argsort, a timsort) orders by (key, index), so equal x keep index order.
+    Only distinct x sharing a key (2^-(c-1) of the span) can come out of x order: then the runs of equal keys are
+    re-sorted stably by x.
+    """
+    n = len(x)
+    if n < 2:
+        return np.arange(n)
+    b = max(1, (n - 1).bit_length())  # bits of the index
+    c = 61 - b  # bits of the key: key <= 2^(c-1) (1 + 4 eps) < 2^c, packed < 2^61
+    lo, hi = x.min(), x.max()
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        span = hi - lo
+        scale = 2.0 ** (c - 1) / span
+    if not (span > 0 and np.isfinite(span) and np.isfinite(scale)):  # all equal, overflow or NaN: plain argsort
+        return np.argsort(x, kind="stable")
+    key = x - lo  # fl(x - lo) <= fl(hi - lo) = span, monotone
+    key *= scale
+    packed = key.astype(np.int64)  # truncation = floor for key >= 0
+    packed <<= b
+    packed |= np.arange(n)
+    packed.sort()
+    order = packed & ((1 << b) - 1)
+    xs = x[order]
+    if (xs[1:] < xs[:-1]).any():
+        packed >>= b  # the sorted keys
+        tie = packed[1:] == packed[:-1]
+        pos = np.flatnonzero(np.concatenate(([False], tie)) | np.concatenate((tie, [False])))
+        sub = order[pos]
+        order[pos] = sub[np.argsort(x[sub], kind="stable")]
+    return order
+
+
 def canonical_order(cloud: ObjectCloud) -> ObjectCloud:
     """The same cloud with rows sorted lexicographically by (x, y, z, boundary, r, g, b).
 
@@ -173,23 +212,42 @@ def canonical_order(cloud: ObjectCloud) -> ObjectCloud:
     row order at the ulp level; sorting first makes :func:`describe_cloud` exactly point-order invariant.
     """
     p, c, b = cloud.points, cloud.colors, cloud.boundary
-    order = np.argsort(p[:, 0], kind="stable")
-    xs = p[order, 0]
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    order = _stable_argsort(x)  # == np.argsort(x, kind="stable") (tested)
+    xs = x[order]
     tie = xs[1:] == xs[:-1]
     if len(order) > 1 and tie.any():  # equal x somewhere: sort by (x, y, z)
-        # Only the runs of equal x need reordering: sort just their rows by (x, y, z). The positions of the runs
+        # Only the runs of equal x need reordering: sort just their rows by (y, z). The positions of the runs
         # are contiguous and x-sorted, ties keep input order (both sorts are stable), so this equals
-        # ``np.lexsort((z, y, x))`` of all rows exactly.
-        pos = np.flatnonzero(np.concatenate(([False], tie)) | np.concatenate((tie, [False])))
-        sub = order[pos]
-        sub = sub[np.lexsort((p[sub, 2], p[sub, 1], p[sub, 0]))]
-        order[pos] = sub
-        ps = p[sub]
-        if (ps[1:] == ps[:-1]).all(axis=1).any():  # duplicate points (only possible within a run): full ties
+        # ``np.lexsort((z, y, x))`` of all rows exactly. Most runs are pairs (i, i + 1): a stable sort of a pair
+        # swaps it iff (y, z) decreases; the longer runs are lexsorted.
+        edge = np.diff(np.concatenate(([0], tie.view(np.int8), [0])))
+        first, last = np.flatnonzero(edge == 1), np.flatnonzero(edge == -1)  # run bounds (sorted positions)
+        two = last - first == 1
+        i = first[two]
+        u, v = order[i], order[i + 1]
+        same_y = y[u] == y[v]
+        swap = (y[u] > y[v]) | (same_y & (z[u] > z[v]))
+        order[i[swap]], order[i[swap] + 1] = v[swap], u[swap]
+        dup = (same_y & (z[u] == z[v])).any()  # duplicate points (only possible within a run)
+        if not dup and not two.all():
+            f, n_run = first[~two], (last - first + 1)[~two]
+            pos = np.repeat(f - (np.cumsum(n_run) - n_run), n_run) + np.arange(int(n_run.sum()))  # ragged ranges
+            sub = order[pos]
+            sub = sub[np.lexsort((z[sub], y[sub], x[sub]))]
+            order[pos] = sub
+            ps = p[sub]
+            dup = (ps[1:] == ps[:-1]).all(axis=1).any()  # consecutive rows of different runs differ in x
+        if dup:  # full ties: the 7-key order
             order = np.lexsort((c[:, 2], c[:, 1], c[:, 0], b, p[:, 2], p[:, 1], p[:, 0]))
     if np.array_equal(order, np.arange(len(order))):
         return cloud
-    return ObjectCloud(p[order], c[order], b[order], cloud.instance_id)
+    # np.take of whole rows is ~3x faster than p[order] on (N, 3); fresh arrays, frozen in place. A permutation of
+    # a checked cloud passes the cloud checks: built without them (and without copies).
+    rows = (np.take(p, order, axis=0), np.take(c, order, axis=0), b[order])
+    for a in rows:
+        a.setflags(write=False)
+    return (ObjectCloud._trusted if isinstance(cloud, ObjectCloud) else ObjectCloud)(*rows, cloud.instance_id)
 
 
 def describe_cloud(cloud: ObjectCloud, params: DescribeParams = DescribeParams(), palette: Any = None
@@ -215,6 +273,20 @@ def describe_cloud(cloud: ObjectCloud, params: DescribeParams = DescribeParams()
                             need_to_flip=bool(aligned.need_to_flip), view=facts)
 
 
+def describe_window(window: FrameWindow, instance_id: int, intrinsics: Intrinsics,
+                    params: DescribeParams = DescribeParams(), palette: Any = None) -> ObjectDescriptor | ObjectSkip:
+    """One instance of a frame, from its :class:`~thor2exp.geometry.FrameWindow`: cloud -> descriptors + facts.
+
+    Returns the ``ObjectSkip`` instead of raising it (the per-object outcome of :func:`describe_frame` and of
+    :class:`~thor2exp.describer.FrameDescriber`'s workers); other errors propagate.
+    """
+    try:
+        cloud = window_cloud(window, instance_id, intrinsics, params.cloud)
+        return describe_cloud(cloud, params, palette)
+    except ObjectSkip as e:
+        return e
+
+
 def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
                    params: DescribeParams = DescribeParams(), palette: Any = None,
                    instance_ids: Iterable[int] | None = None, threads: int = 1) -> FrameResult:
@@ -238,9 +310,10 @@ def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, int
         The ids to describe (default: every id > 0 present, ascending). An id absent from ``labels`` is
         reported as an ``EmptyMask`` skip.
     threads:
-        Objects described concurrently by a thread pool (the heavy steps, Qhull, the filters and the image
-        arithmetic, release the GIL). The result does not depend on it: objects are independent and returned
-        in id order.
+        Objects described concurrently by a thread pool. Most of the per-object work is short NumPy / Qhull /
+        OpenCV calls that hold the GIL, so threads gain little; for speed use
+        :class:`~thor2exp.describer.FrameDescriber` (a persistent pool of worker processes, same results). The
+        result does not depend on it: objects are independent and returned in id order.
 
     Returns
     -------
@@ -260,13 +333,11 @@ def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, int
         raise FrameInputError(f"threads={threads!r} must be an integer >= 1")
 
     def one(k: int) -> ObjectDescriptor | ObjectSkip:
-        try:
-            if k not in boxes:
-                raise EmptyMask(f"instance {k} has no pixel in the label image", instance_id=k)
-            cloud = object_cloud(rgb, depth_m, labels, k, intrinsics, params.cloud, box=boxes[k], validate=False)
-            return describe_cloud(cloud, params, palette)
-        except ObjectSkip as e:
-            return e
+        if k not in boxes:
+            return EmptyMask(f"instance {k} has no pixel in the label image", instance_id=k)
+        # The whole frame as the window (no copy); FrameDescriber ships cropped windows, with the same result.
+        window = FrameWindow(rgb, depth_m, labels, (0, 0), labels.shape, boxes[k])
+        return describe_window(window, k, intrinsics, params, palette)
 
     if threads > 1 and len(ids) > 1:
         from concurrent.futures import ThreadPoolExecutor

@@ -65,16 +65,18 @@ from .transforms import (
     rotate_about_centroid,
     translate_to_origin,
 )
+from .window import FrameWindow, object_window, window_cloud
 from ._checks import FrameInputError
 
 __all__ = [
-    "AlignedObject", "CAM1", "CAM2", "CloudParams", "FactsParams", "FrameInputError", "ObjectCloud",
+    "AlignedObject", "CAM1", "CAM2", "CloudParams", "FactsParams", "FrameInputError", "FrameWindow", "ObjectCloud",
     "REFERENCE_NORMALS", "SyntheticParams", "ViewFacts", "ViewParams",
     "align_object", "align_synthetic", "append_markers", "boundary_pixels", "choose_model", "cmp2", "cmp3",
     "digitize_uniform", "estimate_normals", "knn_indices", "face_flow", "face_labels", "filter_object_points", "footprint_angle",
     "instance_boxes",
-    "largest_contour", "need_to_flip", "normalize_view", "obb_axes", "object_cloud", "occlusion_boundary_mask",
+    "largest_contour", "need_to_flip", "normalize_view", "obb_axes", "object_cloud", "object_window",
+    "occlusion_boundary_mask",
     "orient_cam_bottom", "radius_counts_exact", "radius_outlier_mask", "rot_x", "rot_y", "rot_z",
     "rotate_about_centroid", "round_colors", "select_layer", "synthetic_points", "translate_to_origin",
-    "view_facts", "voxel_down_sample", "voxel_indices",
+    "view_facts", "voxel_down_sample", "voxel_indices", "window_cloud",
 ]

@@ -27,7 +27,7 @@ import numpy as np
 from ..camera import Intrinsics
 from ..errors import ConfigError, EmptyMask, NoValidDepth, TooFewPoints
 from ._checks import FrameInputError, check_frame
-from .filters import radius_outlier_mask, voxel_down_sample
+from .filters import _check_outlier_params, _check_points, _check_voxel, radius_keep_columns, voxel_columns
 
 __all__ = [
     "CloudParams",
@@ -42,6 +42,8 @@ __all__ = [
 ]
 
 _FOUR_NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1))
+_NEIGHBOUR_DR = np.array([d[0] for d in _FOUR_NEIGHBOURS])[:, None]  # (4, 1) row / column steps
+_NEIGHBOUR_DC = np.array([d[1] for d in _FOUR_NEIGHBOURS])[:, None]
 
 
 @dataclass(frozen=True)
@@ -127,6 +129,18 @@ class ObjectCloud:
             object.__setattr__(self, name, frozen(arr))
         object.__setattr__(self, "instance_id", int(self.instance_id))
 
+    @classmethod
+    def _trusted(cls, points: np.ndarray, colors: np.ndarray, boundary: np.ndarray,
+                 instance_id: int = 0) -> "ObjectCloud":
+        """Internal constructor without the checks, for arrays that already pass them: fresh, read-only, owning
+        (N, 3) C-contiguous finite float64 points, (N, 3) uint8 colours, (N,) bool flags (the cloud builders'
+        outputs and their row permutations). Same object as ``ObjectCloud(...)`` would build, without copies."""
+        cloud = object.__new__(cls)
+        for name, arr in (("points", points), ("colors", colors), ("boundary", boundary)):
+            object.__setattr__(cloud, name, arr)
+        object.__setattr__(cloud, "instance_id", int(instance_id))
+        return cloud
+
     def __len__(self) -> int:
         return len(self.points)
 
@@ -146,19 +160,54 @@ def round_colors(colors: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(colors), 0, 255).astype(np.uint8)
 
 
+# instance_boxes scans the label image once per id value while the largest id is at most this (vectorised
+# compares: ~0.1 ms per id on a 1280 x 720 frame, vs ~2-3 ms for scipy's find_objects pixel loop).
+_MAX_SCAN_LABELS = 16
+
+
 def instance_boxes(labels: np.ndarray) -> dict[int, tuple[int, int, int, int]]:
-    """Bounding boxes ``{k: (row0, row1, col0, col1)}`` (half-open) of every instance id k > 0 present."""
+    """Bounding boxes ``{k: (row0, row1, col0, col1)}`` (half-open) of every instance id k > 0 present.
+
+    The same dict as from ``scipy.ndimage.find_objects`` (ascending k, Python ints; tested). 2-D integer label
+    images with ids <= 16 are scanned per id (rows / columns holding k) inside the box of all non-zero pixels.
+    """
+    labels = np.asarray(labels)
+    if labels.size == 0:
+        return {}
+    top = labels.max()
+    if top == 0:
+        return {}
+    if labels.ndim == 2 and labels.dtype.kind in "ui" and 1 <= top <= _MAX_SCAN_LABELS:
+        return _scan_boxes(labels, int(top))
     from scipy import ndimage
 
-    labels = np.asarray(labels)
-    if labels.size == 0 or labels.max() == 0:
-        return {}
     # find_objects indexes by label value; a uint8/uint16 label image with ids up to 65535 is fine.
     slices = ndimage.find_objects(labels)
     out = {}
     for i, s in enumerate(slices):
         if s is not None:
             out[i + 1] = (s[0].start, s[0].stop, s[1].start, s[1].stop)
+    return out
+
+
+def _scan_boxes(labels: np.ndarray, top: int) -> dict[int, tuple[int, int, int, int]]:
+    """:func:`instance_boxes` of a 2-D integer label image whose largest id ``top`` is small (>= 1)."""
+    # Box of all non-zero pixels first (negative ids included: a superset), then per id its rows, and its
+    # columns within those rows. Exact integer work; the same half-open boxes as find_objects.
+    rows = np.flatnonzero(labels.any(axis=1))
+    r0 = int(rows[0])
+    sub = labels[r0:int(rows[-1]) + 1]
+    cols = np.flatnonzero(sub.any(axis=0))
+    c0 = int(cols[0])
+    sub = sub[:, c0:int(cols[-1]) + 1]
+    out = {}
+    for k in range(1, top + 1):
+        m = sub == k
+        rk = np.flatnonzero(m.any(axis=1))
+        if len(rk) == 0:
+            continue
+        ck = np.flatnonzero(m[rk[0]:rk[-1] + 1].any(axis=0))
+        out[k] = (r0 + int(rk[0]), r0 + int(rk[-1]) + 1, c0 + int(ck[0]), c0 + int(ck[-1]) + 1)
     return out
 
 
@@ -184,33 +233,42 @@ def _raw_depth(depth: np.ndarray) -> np.ndarray:
 
 
 def boundary_pixels(labels: np.ndarray, depth_m: np.ndarray, instance_id: int, contour: np.ndarray,
-                    compat: bool = False) -> np.ndarray:
+                    compat: bool = False, origin: tuple[int, int] = (0, 0),
+                    frame_shape: tuple[int, int] | None = None) -> np.ndarray:
     """Occlusion flags (n,) bool of the contour pixels ``contour`` (n, 2) (row, col) (spec §6.2 step 2).
 
     A contour pixel is flagged if the object is cut by the image border there (fixed: any border;
     ``compat``: only the bottom row and the right column), or if a 4-neighbour q has ``labels[q] > 0``,
     ``labels[q] != instance_id`` and a nearer raw depth (invalid = 0 counts as nearer). ``compat`` also lets the
     r-1 / c-1 neighbours of row / column 0 wrap to the opposite border (Python negative indexing in THOR).
+
+    ``labels`` / ``depth_m`` may be a window of the frame (:class:`~thor2exp.geometry.FrameWindow`): ``contour``
+    is then in window coordinates, ``origin`` is the window's (row, col) in the frame and ``frame_shape`` the
+    frame's (H, W), for the border tests. The window must hold every in-frame 4-neighbour of the contour (the
+    instance's box plus one pixel does), and, with ``compat`` and a contour on row / column 0, the whole frame.
     """
     h, w = labels.shape
+    big_h, big_w = (h, w) if frame_shape is None else frame_shape
     r, c = contour[:, 0], contour[:, 1]
+    rf, cf = (r, c) if origin == (0, 0) else (r + origin[0], c + origin[1])
     if compat:
-        cut = (r == h - 1) | (c == w - 1)
+        cut = (rf == big_h - 1) | (cf == big_w - 1)
     else:
-        cut = (r == 0) | (r == h - 1) | (c == 0) | (c == w - 1)
+        cut = (rf == 0) | (rf == big_h - 1) | (cf == 0) | (cf == big_w - 1)
     d0 = _raw_depth(depth_m[r, c])
-    occ = np.zeros(len(r), dtype=bool)
-    for dr, dc in _FOUR_NEIGHBOURS:
-        rr, cc = r + dr, c + dc
-        if compat:
-            inside = ~cut  # THOR never looks at the neighbours of a bottom / right border pixel
-            rr, cc = np.mod(rr, h), np.mod(cc, w)  # -1 wraps; +1 cannot leave the image where not cut
-        else:
-            inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-            rr, cc = np.clip(rr, 0, h - 1), np.clip(cc, 0, w - 1)
-        lab = labels[rr, cc]
-        nearer = _raw_depth(depth_m[rr, cc]) < d0
-        occ |= inside & (lab > 0) & (lab != instance_id) & nearer
+    # The four neighbours at once: (4, n) index arrays, one gather each for labels and depth (the same test per
+    # neighbour as a loop over _FOUR_NEIGHBOURS, or-ed).
+    rr = r[None, :] + _NEIGHBOUR_DR
+    cc = c[None, :] + _NEIGHBOUR_DC
+    if compat:
+        inside = ~cut  # THOR never looks at the neighbours of a bottom / right border pixel
+        rr, cc = np.mod(rr, h), np.mod(cc, w)  # -1 wraps; +1 cannot leave the image where not cut
+    else:
+        inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+        rr, cc = np.clip(rr, 0, h - 1), np.clip(cc, 0, w - 1)
+    lab = labels[rr, cc]
+    nearer = _raw_depth(depth_m[rr, cc]) < d0
+    occ = (inside & (lab > 0) & (lab != instance_id) & nearer).any(axis=0)
     return cut | occ
 
 
@@ -250,31 +308,77 @@ def filter_object_points(points: np.ndarray, colors: np.ndarray, boundary: np.nd
     if boundary.shape != (n,) or boundary.dtype != np.bool_:
         raise FrameInputError(f"boundary must be ({n},) bool, got {boundary.shape} {boundary.dtype}")
     black = ~boundary
-    bp, bc = voxel_down_sample(points[black], params.voxel_size_m, colors[black])
-    if params.filter_outliers and len(bp):
-        keep = radius_outlier_mask(bp, params.outlier_nb_points, params.outlier_radius_m)
-        bp, bc = bp[keep], bc[keep]
-    n_black = len(bp)
+    bp = _check_points(points[black])  # float64, finite (as voxel_down_sample checks)
+    rp = points[boundary]
+    return _assemble_cloud((bp[:, 0], bp[:, 1], bp[:, 2]), colors[black], (rp[:, 0], rp[:, 1], rp[:, 2]),
+                           colors[boundary], params, instance_id)
+
+
+def _assemble_cloud(black: tuple[np.ndarray, np.ndarray, np.ndarray], black_colors: np.ndarray,
+                    red: tuple[np.ndarray, np.ndarray, np.ndarray], red_colors: np.ndarray, params: CloudParams,
+                    instance_id: int, trusted: bool = False) -> ObjectCloud:
+    """Steps 6-8 of :func:`filter_object_points` on coordinate columns (the work of both cloud builders).
+
+    ``black``: (x, y, z) float64 columns of the non-boundary points in input order, ``black_colors`` their
+    (N_b, 3) uint8 colours; ``red``: the boundary points' columns (any float, stored as float64) and (N_r, 3)
+    uint8 colours. The cloud holds the voxel means kept by the radius filter (voxel-index order), then ``red``.
+    ``trusted``: all points are known to be finite (checked by object_cloud), the cloud checks are skipped.
+    """
+    for c in (black_colors, red_colors):
+        if c.dtype != np.uint8:
+            raise FrameInputError(f"colors must be (N, 3) uint8, got {c.shape} {c.dtype}")
+    n_red = len(red_colors)
+    means, counts, csums = [np.zeros(0)] * 3, np.zeros(0), [np.zeros(0)] * 3
+    if len(black[0]):
+        _check_voxel(params.voxel_size_m)
+        means, counts, csums = voxel_columns(*black, params.voxel_size_m, black_colors)
+        if params.filter_outliers:
+            _check_outlier_params(params.outlier_nb_points, params.outlier_radius_m)
+            keep = radius_keep_columns(*means, params.outlier_nb_points, params.outlier_radius_m)
+            if not keep.all():
+                means, counts, csums = [a[keep] for a in means], counts[keep], [s[keep] for s in csums]
+    n_black = len(counts)
     if n_black < params.min_interior_points:
         raise TooFewPoints(
             f"only {n_black} non-boundary points survive the voxel / radius filters "
             f"(> {params.outlier_nb_points} neighbours within {params.outlier_radius_m} m needed)",
-            instance_id=instance_id, interior=n_black, boundary=int(boundary.sum()))
-    rp, rc = points[boundary], colors[boundary]
-    pts = np.concatenate([bp, rp]) if len(rp) else bp
-    if len(pts) < params.min_points:
-        raise TooFewPoints(f"{len(pts)} points after filtering, at least {params.min_points} needed",
+            instance_id=instance_id, interior=n_black, boundary=n_red)
+    n = n_black + n_red
+    if n < params.min_points:
+        raise TooFewPoints(f"{n} points after filtering, at least {params.min_points} needed",
                            instance_id=instance_id)
-    cols = np.concatenate([round_colors(bc), rc]) if len(rp) else round_colors(bc)
-    flags = np.concatenate([np.zeros(n_black, dtype=bool), np.ones(len(rp), dtype=bool)])
+    # Filled column by column (no (N, 3) temporaries, no concatenation); the same values as stacking the voxel
+    # means / rounded mean colours over the boundary rows. Mean colour = round_colors(sums / counts): rint (half to
+    # even) of the float mean; its clip to 0..255 is a no-op for a mean of uint8 values and is left out.
+    pts = np.empty((n, 3))
+    cols = np.empty((n, 3), dtype=np.uint8)
+    for d in range(3):
+        pts[:n_black, d] = means[d]
+        pts[n_black:, d] = red[d]
+        mean = csums[d] / counts
+        cols[:n_black, d] = np.rint(mean, out=mean)  # integral values in 0..255: the uint8 cast is exact
+    cols[n_black:] = red_colors
+    flags = np.zeros(n, dtype=bool)
+    flags[n_black:] = True
     for a in (pts, cols, flags):
         a.setflags(write=False)  # fresh arrays: frozen in place, no copy
-    return ObjectCloud(pts, cols, flags, instance_id)
+    return (ObjectCloud._trusted if trusted else ObjectCloud)(pts, cols, flags, instance_id)
+
+
+def _pixel_colors(rgb: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """``rgb[sel]``: the (n, 3) colours of the pixels of boolean mask ``sel`` (h, w) in row-major order.
+
+    For uint8 RGB with packed pixels each pixel is gathered as one 3-byte item (a void view): the same bytes as
+    NumPy's (n, 3) fancy gather, ~30x faster (that one copies element by element)."""
+    if rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3 and rgb.strides[1:] == (3, 1):
+        return rgb.view(np.dtype((np.void, 3)))[..., 0][sel].view(np.uint8).reshape(-1, 3)
+    return rgb[sel]
 
 
 def object_cloud(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, instance_id: int,
                  intrinsics: Intrinsics, params: CloudParams = CloudParams(), *,
-                 box: tuple[int, int, int, int] | None = None, validate: bool = True) -> ObjectCloud:
+                 box: tuple[int, int, int, int] | None = None, validate: bool = True,
+                 origin: tuple[int, int] = (0, 0), frame_shape: tuple[int, int] | None = None) -> ObjectCloud:
     """The filtered coloured cloud of instance ``instance_id`` (spec §6.2).
 
     Parameters
@@ -294,13 +398,17 @@ def object_cloud(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, insta
     box:
         Optional precomputed bounding box (row0, row1, col0, col1) of the instance (speed; see
         :func:`instance_boxes`). ``validate=False`` skips the array checks (callers that checked the frame).
+    origin, frame_shape:
+        When the arrays are a window of the frame (:func:`~thor2exp.geometry.window_cloud` passes them):
+        the window's (row, col) in the frame and the frame's (H, W); ``box`` is then in window coordinates.
+        The result equals the cloud built from the whole frame (same pixel coordinates, same border tests).
 
     Raises
     ------
     EmptyMask, NoValidDepth, TooFewPoints
         Degenerate objects (typed :class:`~thor2exp.errors.ObjectSkip`; callers count them).
     """
-    if validate:
+    if validate and frame_shape is None:
         rgb, depth_m, labels = check_frame(rgb, depth_m, labels, intrinsics)
     k = int(instance_id)
     h, w = labels.shape
@@ -319,18 +427,38 @@ def object_cloud(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, insta
     contour = largest_contour(mask)
     contour[:, 0] += r0
     contour[:, 1] += c0
-    flags = boundary_pixels(labels, depth_m, k, contour, params.boundary_compat)
+    flags = boundary_pixels(labels, depth_m, k, contour, params.boundary_compat, origin, frame_shape)
     d = depth_m[r0:r1, c0:c1]
     valid = mask & (d >= params.depth_min_m) & (d <= params.depth_max_m)  # NaN compares False
-    rr, cc = np.nonzero(valid)  # row-major order, as THOR's pixel loop
-    if len(rr) == 0:
+    if not valid.any():
         raise NoValidDepth(f"instance {k}: none of its {int(mask.sum())} pixels has a depth in "
                            f"[{params.depth_min_m}, {params.depth_max_m}] m", instance_id=k)
-    z = d[rr, cc].astype(np.float64)
-    rr_full, cc_full = rr + r0, cc + c0
-    points = intrinsics.backproject(rr_full, cc_full, z)
-    colors = rgb[rr_full, cc_full]
-    bmask = np.zeros((r1 - r0, c1 - c0), dtype=bool)
-    bmask[contour[flags, 0] - r0, contour[flags, 1] - c0] = True
-    boundary = bmask[rr, cc]
-    return filter_object_points(points, colors, boundary, params, k)
+    # Boundary ("red") and interior ("black") pixels. Boolean-mask gathers return row-major order, as THOR's
+    # pixel loop: the same points as splitting the row-major point list by its boundary flags.
+    red = np.zeros(valid.shape, dtype=bool)
+    red[contour[flags, 0] - r0, contour[flags, 1] - c0] = True
+    red &= valid
+    black = valid & ~red
+    # Back-projection (Intrinsics.backproject, frame pixel coordinates) per column: x = ((c - cx) * z) / fx,
+    # y = ((r - cy) * z) / fy with (c - cx), (r - cy) taken from per-column / per-row tables (same float values).
+    xc = np.arange(c0 + origin[1], c1 + origin[1]).astype(np.float64) - intrinsics.cx
+    yr = np.arange(r0 + origin[0], r1 + origin[0]).astype(np.float64) - intrinsics.cy
+    rgb_crop = rgb[r0:r1, c0:c1]
+
+    def columns(sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        z = np.asarray(d[sel], dtype=np.float64)
+        x = np.broadcast_to(xc, sel.shape)[sel]
+        x *= z
+        x /= intrinsics.fx
+        y = np.broadcast_to(yr[:, None], sel.shape)[sel]
+        y *= z
+        y /= intrinsics.fy
+        return x, y, z
+
+    black_xyz, red_xyz = columns(black), columns(red)
+    # Valid depths give finite points unless the intrinsics are absurd; then fail as filter_object_points does
+    # (non-finite non-boundary points: ValueError; boundary points: the ObjectCloud check).
+    if not all(np.isfinite(a).all() for a in black_xyz):
+        raise ValueError("points contains NaN or inf; remove invalid points first")
+    return _assemble_cloud(black_xyz, _pixel_colors(rgb_crop, black), red_xyz, _pixel_colors(rgb_crop, red), params,
+                           k, trusted=all(np.isfinite(a).all() for a in red_xyz))
