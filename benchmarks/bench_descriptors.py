@@ -3,14 +3,16 @@
 * ``object``: view normalisation + TOPS + TOPS2 (``align_object`` + ``compute_descriptors`` with a colour network)
   for a typical object of ~5,000 points (the demo frame's object closest to that size), single thread,
   target <= 5 ms median; with its parts (VN + final transforms, of which the convex hull; TOPS + TOPS2).
-* ``frame``: ``describe_frame`` on a synthetic 1280 x 720 frame with six boxes / cylinders at 0.8-1.5 m
+* ``frame``: a synthetic 1280 x 720 frame with six boxes / cylinders at 0.8-1.5 m
   (``thor2exp.geometry.testing.demo_frame``: analytic ray casting, 0.5 mm depth noise, millimetre depth),
-  images -> clouds (filters) -> descriptors (TOPS + TOPS2) -> view facts, ``describe_frame(..., threads=2)``
-  (objects on a 2-thread pool; same results as one thread, checked), target <= 60 ms; also with one thread
-  (reported, no target), with a per-stage breakdown (the stages timed separately on the same objects, one
-  thread), and once more with ``facts.face_labels=always`` (KNN-30 normals and face labels for every object, as
-  THOR computes them; the default computes them only when the flow rule consults them, same decision). The
-  per-object work stays single-threaded inside (BLAS, OpenCV and Open3D limited to 1).
+  images -> clouds (filters) -> descriptors (TOPS + TOPS2) -> view facts, by a warm
+  :class:`~thor2exp.describer.FrameDescriber` with 2 worker processes (the objects of the frame shared between
+  them; results checked equal to ``describe_frame``), target <= 60 ms. ``cpu_ms_main`` is the calling process's
+  CPU only. Also reported, no target: ``describe_frame`` in one process (one thread, and objects on 2 threads),
+  a per-stage breakdown (the stages timed separately on the same objects, one thread), and the describer with
+  ``facts.face_labels=always`` (KNN-30 normals and face labels for every object, as THOR computes them; the
+  default computes them only when the flow rule consults them, same decision). The per-object work stays
+  single-threaded inside (BLAS, OpenCV and Open3D limited to 1).
 * ``persim``: the same slices' diagrams rasterised by persim (``ImageGrid(backend="persim")``) vs the
   descriptors engineer's table-driven images; reports the speed-up (the images must be equal).
 * ``radius``: the exact radius outlier filter (220 @ 5 cm) vs Open3D's ``remove_radius_outlier`` and vs a
@@ -109,26 +111,34 @@ def run(quick: bool = False) -> list[dict]:
         rows.append(result(name, wall * 1e3, "ms", cpu_ms=round(cpu * 1e3, 3)))
 
     # -- whole frame --------------------------------------------------------------------------------------
-    def frame(threads: int = 2):
-        return describe_frame(rgb, depth, labels, K, params, palette=palette, threads=threads)
+    from thor2exp.describer import FrameDescriber
 
-    res = frame()
-    res1 = frame(1)
-    same = all(np.array_equal(a.images, b.images) and np.array_equal(a.embeddings, b.embeddings)
-               for a, b in zip(res.objects, res1.objects)) and len(res.objects) == len(res1.objects)
-    wall, cpu = _median(frame, rep, warmup=1)
-    rows.append(result("frame: 6 objects 1280x720, images -> TOPS/TOPS2 + view facts (threads=2)", wall * 1e3,
-                       "ms", target="<= 60 ms", ok=wall <= 0.060 and same, cpu_ms=round(cpu * 1e3, 3),
-                       objects=len(res.objects), skipped=len(res.skipped), points=int(sum(sizes.values())),
-                       same_as_1_thread=bool(same)))
-    wall, cpu = _median(lambda: frame(1), rep, warmup=1)
-    rows.append(result("frame, single thread (threads=1)", wall * 1e3, "ms", cpu_ms=round(cpu * 1e3, 3)))
+    ref = describe_frame(rgb, depth, labels, K, params, palette=palette)
+
+    def same_as_ref(res) -> bool:
+        return len(res.objects) == len(ref.objects) and len(res.skipped) == len(ref.skipped) and all(
+            np.array_equal(a.images, b.images) and np.array_equal(a.embeddings, b.embeddings) and a.view == b.view
+            for a, b in zip(res.objects, ref.objects))
+
+    with FrameDescriber(params, palette, workers=2) as describer:
+        same = same_as_ref(describer(rgb, depth, labels, K))
+        wall, cpu = _median(lambda: describer(rgb, depth, labels, K), rep, warmup=2)
+    rows.append(result("frame: 6 objects 1280x720, images -> TOPS/TOPS2 + view facts (FrameDescriber, 2 workers)",
+                       wall * 1e3, "ms", target="<= 60 ms", ok=wall <= 0.060 and same, cpu_ms_main=round(cpu * 1e3, 3),
+                       objects=len(ref.objects), skipped=len(ref.skipped), points=int(sum(sizes.values())),
+                       same_as_describe_frame=bool(same)))
+    wall, cpu = _median(lambda: describe_frame(rgb, depth, labels, K, params, palette=palette), rep, warmup=1)
+    rows.append(result("frame, one process (describe_frame)", wall * 1e3, "ms", cpu_ms=round(cpu * 1e3, 3)))
+    wall, cpu = _median(lambda: describe_frame(rgb, depth, labels, K, params, palette=palette, threads=2), rep,
+                        warmup=1)
+    rows.append(result("frame, one process, objects on 2 threads (describe_frame threads=2)", wall * 1e3, "ms",
+                       cpu_ms=round(cpu * 1e3, 3)))
 
     always = build_params(DescribeParams, {"facts": {"face_labels": "always"}})
-    wall, cpu = _median(lambda: describe_frame(rgb, depth, labels, K, always, palette=palette, threads=2), rep,
-                        warmup=1)
-    rows.append(result("frame, face labels for every object (facts.face_labels=always, threads=2)", wall * 1e3,
-                       "ms", cpu_ms=round(cpu * 1e3, 3)))
+    with FrameDescriber(always, palette, workers=2) as describer:
+        wall, cpu = _median(lambda: describer(rgb, depth, labels, K), rep, warmup=1)
+    rows.append(result("frame, face labels for every object (facts.face_labels=always, FrameDescriber, 2 workers)",
+                       wall * 1e3, "ms", cpu_ms_main=round(cpu * 1e3, 3)))
 
     # per-stage breakdown over the six objects (same work as describe_frame, timed stage by stage)
     aligned = {k: align_object(c, params.view) for k, c in clouds.items()}

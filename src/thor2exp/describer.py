@@ -1,0 +1,226 @@
+"""Describe frame after frame with a persistent pool of worker processes (robots, benchmarks, long runs).
+
+:func:`~thor2exp.describe.describe_frame` is one call per frame in the calling process. Its per-object work is
+many short NumPy / Qhull / OpenCV calls, so threads barely overlap (the GIL), and a fresh process pool per frame
+would cost more than the frame. :class:`FrameDescriber` keeps ``workers`` processes alive, each holding the
+parameters and the colour network, and sends them one object at a time::
+
+    from thor2exp.describer import FrameDescriber
+
+    with FrameDescriber(DescribeParams(), palette=net, workers=2) as describer:
+        for rgb, depth_m, labels in frames:
+            res = describer(rgb, depth_m, labels, intrinsics)     # a FrameResult, as describe_frame returns
+
+What travels per object is the instance's window of the frame (its bounding box plus one pixel, the pixels the
+cloud construction reads), not the whole frame: about 15 bytes per window pixel. Objects go largest first to
+whichever worker is free; results come back in id order. The results are bit-for-bit those of
+``describe_frame(...)`` with the same arguments (tested): every object is computed by the same code, on the
+same pixel values, at the same frame coordinates (:func:`~thor2exp.geometry.object_window`).
+
+``workers=1`` runs everything in the calling process (no pool). Worker processes start with ``spawn`` by
+default (safe next to threaded libraries such as Open3D and torch); they are started and warmed up in the
+constructor (about 1-2 s), so the first frame is as fast as the later ones. A worker that dies (killed, out
+of memory) makes that call raise :class:`DescriberError`; the next call starts a fresh pool.
+"""
+
+from __future__ import annotations
+
+import os
+import weakref
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Iterable
+
+import numpy as np
+
+from .camera import Intrinsics
+from .describe import DescribeParams, FrameResult, ObjectDescriptor, describe_frame, describe_window
+from .errors import EmptyMask, ObjectSkip, Thor2Error
+from .geometry import FrameWindow, instance_boxes, object_window
+from .geometry._checks import FrameInputError, check_frame
+
+__all__ = ["FrameDescriber", "DescriberError"]
+
+START_METHODS = ("spawn", "forkserver", "fork")
+
+
+class DescriberError(Thor2Error, RuntimeError):
+    """The worker pool of a :class:`FrameDescriber` failed (a worker died, or the describer is closed)."""
+
+
+# -- worker side ---------------------------------------------------------------------------------------------------
+# The state of one worker process, set once by the pool initializer (each process has its own copy).
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(params: DescribeParams, palette: Any) -> None:
+    # One core per worker: the parallelism is across objects, so nested BLAS / OpenCV / Open3D threads would only
+    # oversubscribe the machine. (The environment variables reach libraries loaded after this point.)
+    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[k] = "1"
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:  # pragma: no cover (threadpoolctl ships with scikit-learn, a dependency)
+        pass
+    import cv2
+
+    cv2.setNumThreads(1)
+    _WORKER["params"] = params
+    _WORKER["palette"] = palette
+    # Build the radius filter's cached stencils now rather than during the first frame (~10 ms): a flat 3 mm
+    # grid patch puts points on both sides of the neighbour-count threshold.
+    from .geometry import radius_outlier_mask
+
+    g = np.arange(0.0, 0.2, 0.003)
+    xs, ys = np.meshgrid(g, g)
+    patch = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 1.0)], axis=1)
+    radius_outlier_mask(patch, params.cloud.outlier_nb_points, params.cloud.outlier_radius_m)
+
+
+def _ping() -> int:
+    return os.getpid()
+
+
+def _describe_task(window: FrameWindow, instance_id: int, intrinsics: Intrinsics) -> ObjectDescriptor | ObjectSkip:
+    return describe_window(window, instance_id, intrinsics, _WORKER["params"], _WORKER["palette"])
+
+
+# -- main side -----------------------------------------------------------------------------------------------------
+def _shutdown(pool: ProcessPoolExecutor) -> None:
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _refreeze(d: ObjectDescriptor | ObjectSkip) -> ObjectDescriptor | ObjectSkip:
+    # Arrays arrive writeable from the worker; the in-process results are read-only, so these are too.
+    if isinstance(d, ObjectDescriptor):
+        for a in (d.images, d.embeddings):
+            if a is not None:
+                a.setflags(write=False)
+    return d
+
+
+class FrameDescriber:
+    """Frame -> :class:`~thor2exp.describe.FrameResult`, with the objects on a persistent process pool.
+
+    Parameters
+    ----------
+    params:
+        :class:`~thor2exp.describe.DescribeParams` for every frame.
+    palette:
+        Colour network for TOPS2 (``None``: TOPS only). Each worker receives a copy once, at start.
+    workers:
+        Worker processes (>= 1). 1 = no pool: each call is :func:`~thor2exp.describe.describe_frame`. More
+        workers than cores only adds overhead; the objects of one frame are the unit of parallelism.
+    start_method:
+        ``"spawn"`` (default), ``"forkserver"`` or ``"fork"`` (faster start; unsafe after threads were started).
+
+    Use it as a context manager or call :meth:`close`; a describer that is garbage-collected shuts its pool
+    down too. Scripts that use ``workers > 1`` with ``spawn`` need the ``if __name__ == "__main__":`` guard.
+    """
+
+    def __init__(self, params: DescribeParams = DescribeParams(), palette: Any = None, *, workers: int = 1,
+                 start_method: str = "spawn"):
+        if not isinstance(params, DescribeParams):
+            raise FrameInputError(f"params must be a DescribeParams, got {type(params).__name__}")
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise FrameInputError(f"workers={workers!r} must be an integer >= 1")
+        if start_method not in START_METHODS:
+            raise FrameInputError(f"start_method={start_method!r} must be one of {list(START_METHODS)}")
+        self.params = params
+        self.palette = palette
+        self.workers = workers
+        self.start_method = start_method
+        self._pool: ProcessPoolExecutor | None = None
+        self._finalizer: weakref.finalize | None = None
+        self._closed = False
+        if workers > 1:
+            self._start()
+
+    # -- pool lifecycle ----------------------------------------------------------------------------------------
+    def _start(self) -> None:
+        import multiprocessing
+
+        pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context(self.start_method),
+                                   initializer=_init_worker, initargs=(self.params, self.palette))
+        self._pool = pool
+        self._finalizer = weakref.finalize(self, _shutdown, pool)
+        # Start every worker now (the executor would start them one submission at a time) and wait until each
+        # has run its initializer, so the first frame does not pay for process start-up and imports.
+        try:
+            for f in [pool.submit(_ping) for _ in range(self.workers)]:
+                f.result()
+        except BrokenProcessPool as e:
+            self._drop_pool()
+            raise DescriberError(f"the worker processes could not start ({e}); with start_method='spawn' a "
+                                 "script needs an `if __name__ == '__main__':` guard") from None
+
+    def _drop_pool(self) -> None:
+        if self._finalizer is not None:
+            self._finalizer()  # shuts the pool down (once)
+        self._pool, self._finalizer = None, None
+
+    def close(self) -> None:
+        """Stop the worker processes. Calling the describer afterwards raises :class:`DescriberError`."""
+        self._drop_pool()
+        self._closed = True
+
+    def __enter__(self) -> "FrameDescriber":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- describing -----------------------------------------------------------------------------------------------
+    def __call__(self, rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
+                 instance_ids: Iterable[int] | None = None) -> FrameResult:
+        return self.describe(rgb, depth_m, labels, intrinsics, instance_ids)
+
+    def describe(self, rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
+                 instance_ids: Iterable[int] | None = None) -> FrameResult:
+        """Describe every instance of one frame; same arguments and result as
+        :func:`~thor2exp.describe.describe_frame` (without ``params`` / ``palette``, given at construction)."""
+        if self._closed:
+            raise DescriberError("this FrameDescriber is closed; create a new one")
+        if self.workers == 1:
+            return describe_frame(rgb, depth_m, labels, intrinsics, self.params, self.palette, instance_ids)
+        rgb, depth_m, labels = check_frame(rgb, depth_m, labels, intrinsics)
+        boxes = instance_boxes(labels)
+        if instance_ids is None:
+            ids = sorted(boxes)
+        else:
+            ids = [int(k) for k in instance_ids]
+            bad = [k for k in ids if k <= 0]
+            if bad:
+                raise FrameInputError(f"instance_ids must be label values > 0 (0 is background), got {bad}")
+        if self._pool is None:
+            self._start()
+        pool = self._pool
+        assert pool is not None
+        outcomes: list[ObjectDescriptor | ObjectSkip | None] = [None] * len(ids)
+        futures: dict[int, Future] = {}
+        compat = self.params.cloud.boundary_compat
+
+        def area(k: int) -> int:
+            b = boxes[k]
+            return (b[1] - b[0]) * (b[3] - b[2])
+
+        try:
+            # Largest objects first (box area as the size proxy) keeps the workers evenly loaded.
+            for i in sorted(range(len(ids)), key=lambda i: -area(ids[i]) if ids[i] in boxes else 0):
+                k = ids[i]
+                if k not in boxes:
+                    outcomes[i] = EmptyMask(f"instance {k} has no pixel in the label image", instance_id=k)
+                    continue
+                window = object_window(rgb, depth_m, labels, boxes[k], compat)
+                futures[i] = pool.submit(_describe_task, window, k, intrinsics)
+            for i, f in futures.items():
+                outcomes[i] = _refreeze(f.result())
+        except BrokenProcessPool:
+            self._drop_pool()
+            raise DescriberError("a worker process of the FrameDescriber died (killed, or out of memory) while "
+                                 "describing this frame; the next call starts a fresh pool") from None
+        objects = [o for o in outcomes if isinstance(o, ObjectDescriptor)]
+        skipped = [(k, o) for k, o in zip(ids, outcomes) if isinstance(o, ObjectSkip)]
+        return FrameResult(objects=objects, skipped=skipped)

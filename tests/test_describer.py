@@ -1,0 +1,168 @@
+"""FrameDescriber (persistent process pool) and the frame windows it ships: bit-identical to describe_frame."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from thor2exp.camera import Intrinsics
+from thor2exp.config import build_params
+from thor2exp.describe import DescribeParams, describe_frame
+from thor2exp.describer import DescriberError, FrameDescriber
+from thor2exp.errors import EmptyMask, NoValidDepth
+from thor2exp.geometry import FrameWindow, instance_boxes, object_cloud, object_window, window_cloud
+from thor2exp.geometry._checks import FrameInputError
+from thor2exp.geometry.testing import demo_frame
+
+K = Intrinsics.uwis()
+COMPAT = build_params(DescribeParams, {"cloud": {"boundary_compat": True}})
+
+
+def _frames():
+    """The demo frame (object 1 cut by the left border) and copies shifted so objects touch every border."""
+    rgb, depth, labels, _ = demo_frame(1, K, noise_m=0.0005)
+    depth = depth.copy()
+    depth[::29, ::31] = np.nan  # holes
+    out = [("demo", rgb, depth, labels)]
+    boxes = instance_boxes(labels)
+    # top-left: move the frame up / left so that instance 2 starts at row 0 and instance 1 still at col 0
+    dr = boxes[2][0]
+    out.append(("top", np.roll(rgb, -dr, axis=0), np.roll(depth, -dr, axis=0), np.roll(labels, -dr, axis=0)))
+    # bottom-right: flip, so the left-cut object is cut by the right border and the top row becomes the bottom
+    out.append(("flipped", rgb[::-1, ::-1].copy(), depth[::-1, ::-1].copy(), labels[::-1, ::-1].copy()))
+    return out
+
+
+FRAMES = _frames()
+
+
+def _same(a, b) -> None:
+    assert [d.instance_id for d in a.objects] == [d.instance_id for d in b.objects]
+    for x, y in zip(a.objects, b.objects):
+        assert np.array_equal(x.images, y.images)
+        assert (x.embeddings is None) == (y.embeddings is None)
+        if x.embeddings is not None:
+            assert np.array_equal(x.embeddings, y.embeddings)
+        assert (x.n_layers, x.need_to_flip, x.view) == (y.n_layers, y.need_to_flip, y.view)
+        assert not x.images.flags.writeable and not y.images.flags.writeable
+    assert [(k, type(s), str(s)) for k, s in a.skipped] == [(k, type(s), str(s)) for k, s in b.skipped]
+
+
+@pytest.mark.parametrize("compat", [False, True])
+@pytest.mark.parametrize("name", [f[0] for f in FRAMES])
+def test_window_cloud_equals_full_frame_cloud(name, compat):
+    _, rgb, depth, labels = next(f for f in FRAMES if f[0] == name)
+    params = (COMPAT if compat else DescribeParams()).cloud
+    boxes = instance_boxes(labels)
+    touched = set()
+    for k, box in boxes.items():
+        w = object_window(rgb, depth, labels, box, compat)
+        h_w, w_w = w.labels.shape
+        assert w.frame_shape == labels.shape
+        if not (compat and (box[0] == 0 or box[2] == 0)):
+            assert h_w <= box[1] - box[0] + 2 and w_w <= box[3] - box[2] + 2  # a window, not the frame
+        touched |= {s for s, hit in (("top", box[0] == 0), ("left", box[2] == 0),
+                                     ("bottom", box[1] == labels.shape[0]), ("right", box[3] == labels.shape[1]))
+                    if hit}
+        try:
+            full = object_cloud(rgb, depth, labels, k, K, params, box=box)
+        except Exception as e:  # the window must fail the same way
+            with pytest.raises(type(e)):
+                window_cloud(w, k, K, params)
+            continue
+        win = window_cloud(w, k, K, params)
+        for a, b in ((full.points, win.points), (full.colors, win.colors), (full.boundary, win.boundary)):
+            assert np.array_equal(a, b)
+        assert win.boundary.any() == full.boundary.any()
+    if name == "top":
+        assert {"top", "left"} <= touched
+    if name == "flipped":
+        assert {"right"} <= touched
+
+
+def test_frame_window_validation():
+    rgb, depth, labels = FRAMES[0][1:]
+    with pytest.raises(FrameInputError, match="origin"):
+        FrameWindow(rgb[:10, :10], depth[:10, :10], labels[:10, :10], (715, 0), labels.shape, (0, 5, 0, 5))
+    with pytest.raises(FrameInputError, match="box"):
+        FrameWindow(rgb[:10, :10], depth[:10, :10], labels[:10, :10], (0, 0), labels.shape, (0, 11, 0, 5))
+    with pytest.raises(FrameInputError, match="depth_m"):
+        FrameWindow(rgb[:10, :10], depth[:9, :10], labels[:10, :10], (0, 0), labels.shape, (0, 5, 0, 5))
+    w = object_window(rgb, depth, labels, instance_boxes(labels)[3])
+    with pytest.raises(FrameInputError, match="intrinsics"):
+        window_cloud(w, 3, Intrinsics.ocid_default(), DescribeParams().cloud)
+
+
+@pytest.fixture(scope="module")
+def palette(tmp_path_factory):
+    from thor2exp.color.testing import small_network
+
+    return small_network(tmp_path_factory.mktemp("palette"))
+
+
+@pytest.fixture(scope="module")
+def describer(palette):
+    with FrameDescriber(DescribeParams(), palette, workers=2) as d:
+        yield d
+
+
+def test_pool_equals_describe_frame(describer, palette):
+    for _, rgb, depth, labels in FRAMES:
+        _same(describer(rgb, depth, labels, K), describe_frame(rgb, depth, labels, K, DescribeParams(), palette))
+    # twice in a row on the same pool: no state carried between frames
+    rgb, depth, labels = FRAMES[1][1:]
+    _same(describer(rgb, depth, labels, K), describer(rgb, depth, labels, K))
+
+
+def test_pool_equals_describe_frame_compat():
+    with FrameDescriber(COMPAT, None, workers=2) as d:
+        for _, rgb, depth, labels in FRAMES:
+            _same(d(rgb, depth, labels, K), describe_frame(rgb, depth, labels, K, COMPAT))
+
+
+def test_pool_typed_skips_and_ids(describer, palette):
+    rgb, depth, labels = (a.copy() for a in FRAMES[0][1:])
+    depth[labels == 4] = np.nan  # no valid depth
+    res = describer(rgb, depth, labels, K, instance_ids=[4, 2, 9])
+    assert [d.instance_id for d in res.objects] == [2]
+    kinds = {k: type(s) for k, s in res.skipped}
+    assert kinds == {4: NoValidDepth, 9: EmptyMask}
+    assert res.skipped[0][1].context["instance_id"] == 4  # the context survives the trip from the worker
+    _same(res, describe_frame(rgb, depth, labels, K, DescribeParams(), palette, instance_ids=[4, 2, 9]))
+    with pytest.raises(FrameInputError, match="instance_ids"):
+        describer(rgb, depth, labels, K, instance_ids=[0])
+    with pytest.raises(FrameInputError, match="intrinsics"):
+        describer(rgb, depth, labels, Intrinsics.ocid_default())
+
+
+def test_single_worker_is_describe_frame(palette):
+    rgb, depth, labels = FRAMES[0][1:]
+    with FrameDescriber(DescribeParams(), palette) as d:
+        assert d._pool is None
+        _same(d(rgb, depth, labels, K), describe_frame(rgb, depth, labels, K, DescribeParams(), palette))
+    with pytest.raises(DescriberError, match="closed"):
+        d(rgb, depth, labels, K)
+
+
+@pytest.mark.parametrize("kwargs", [{"workers": 0}, {"workers": True}, {"start_method": "threads"}])
+def test_describer_arguments(kwargs):
+    with pytest.raises(FrameInputError):
+        FrameDescriber(DescribeParams(), **kwargs)
+    with pytest.raises(FrameInputError, match="DescribeParams"):
+        FrameDescriber({"cloud": {}})
+
+
+def test_dead_worker_is_reported_and_replaced():
+    rgb, depth, labels = FRAMES[0][1:]
+    with FrameDescriber(DescribeParams(), None, workers=2) as d:
+        ref = d(rgb, depth, labels, K)
+        for pid in list(d._pool._processes):
+            os.kill(pid, signal.SIGKILL)
+        time.sleep(0.2)
+        with pytest.raises(DescriberError, match="died"):
+            d(rgb, depth, labels, K)
+        _same(d(rgb, depth, labels, K), ref)  # a fresh pool
