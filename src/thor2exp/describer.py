@@ -26,6 +26,7 @@ of memory) makes that call raise :class:`DescriberError`; the next call starts a
 from __future__ import annotations
 
 import os
+import threading
 import weakref
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -53,7 +54,7 @@ class DescriberError(Thor2Error, RuntimeError):
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(params: DescribeParams, palette: Any) -> None:
+def _init_worker(params: DescribeParams, palette: Any, barrier: Any) -> None:
     # One core per worker: the parallelism is across objects, so nested BLAS / OpenCV / Open3D threads would only
     # oversubscribe the machine. (The environment variables reach libraries loaded after this point.)
     for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -69,6 +70,7 @@ def _init_worker(params: DescribeParams, palette: Any) -> None:
     cv2.setNumThreads(1)
     _WORKER["params"] = params
     _WORKER["palette"] = palette
+    _WORKER["barrier"] = barrier
     # Build the radius filter's cached stencils now rather than during the first frame (~10 ms): a flat 3 mm
     # grid patch puts points on both sides of the neighbour-count threshold.
     from .geometry import radius_outlier_mask
@@ -80,6 +82,8 @@ def _init_worker(params: DescribeParams, palette: Any) -> None:
 
 
 def _ping() -> int:
+    # Every worker's ping waits for all the others: the pings of the warm-up land on distinct, initialised workers.
+    _WORKER["barrier"].wait(timeout=120)
     return os.getpid()
 
 
@@ -142,16 +146,17 @@ class FrameDescriber:
     def _start(self) -> None:
         import multiprocessing
 
-        pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context(self.start_method),
-                                   initializer=_init_worker, initargs=(self.params, self.palette))
+        ctx = multiprocessing.get_context(self.start_method)
+        pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_init_worker,
+                                   initargs=(self.params, self.palette, ctx.Barrier(self.workers)))
         self._pool = pool
         self._finalizer = weakref.finalize(self, _shutdown, pool)
         # Start every worker now (the executor would start them one submission at a time) and wait until each
         # has run its initializer, so the first frame does not pay for process start-up and imports.
         try:
-            for f in [pool.submit(_ping) for _ in range(self.workers)]:
-                f.result()
-        except BrokenProcessPool as e:
+            pids = {f.result() for f in [pool.submit(_ping) for _ in range(self.workers)]}
+            assert len(pids) == self.workers
+        except (BrokenProcessPool, threading.BrokenBarrierError) as e:
             self._drop_pool()
             raise DescriberError(f"the worker processes could not start ({e}); with start_method='spawn' a "
                                  "script needs an `if __name__ == '__main__':` guard") from None

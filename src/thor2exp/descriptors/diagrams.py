@@ -86,16 +86,20 @@ def thor_pairs(layer: np.ndarray, col: np.ndarray, y: np.ndarray, n_layers: int,
     at least one pair (each occupied column gives one).
     """
     n_cols = columns.shape[0]
-    key = layer * n_cols + col
-    n_cells = n_layers * n_cols
-    ymin = np.full(n_cells, np.inf)
-    ymax = np.full(n_cells, -np.inf)
-    np.minimum.at(ymin, key, y)
-    np.maximum.at(ymax, key, y)
-    cells = np.flatnonzero(ymax >= ymin)
+    cells, ymin, ymax = _cell_extrema(layer * n_cols + col, y, n_layers * n_cols)
     birth = columns[cells % n_cols]
-    death = birth + (ymax[cells] - ymin[cells])
+    death = birth + (ymax - ymin)
     return cells // n_cols, birth, death
+
+
+def _cell_extrema(key: np.ndarray, values: np.ndarray, n_cells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The occupied cells (ascending) of ``key`` in [0, n_cells) and the min / max of ``values`` in each."""
+    vmin = np.full(n_cells, np.inf)
+    vmax = np.full(n_cells, -np.inf)
+    np.minimum.at(vmin, key, values)
+    np.maximum.at(vmax, key, values)
+    cells = np.flatnonzero(vmax >= vmin)
+    return cells, vmin[cells], vmax[cells]
 
 
 def thor_pairs_keys(key: np.ndarray, ky: np.ndarray, f: float, n_layers: int,
@@ -108,15 +112,10 @@ def thor_pairs_keys(key: np.ndarray, ky: np.ndarray, f: float, n_layers: int,
     ``thor_pairs``' arrays, bit for bit, plus each pair's column index (birth = columns[pair_column]).
     """
     n_cols = columns.shape[0]
-    n_cells = n_layers * n_cols
-    kmin = np.full(n_cells, np.inf)
-    kmax = np.full(n_cells, -np.inf)
-    np.minimum.at(kmin, key, ky)
-    np.maximum.at(kmax, key, ky)
-    cells = np.flatnonzero(kmax >= kmin)
+    cells, kmin, kmax = _cell_extrema(key, ky, n_layers * n_cols)
     pair_col = cells % n_cols
     birth = columns[pair_col]
-    death = birth + (kmax[cells] / f - kmin[cells] / f)
+    death = birth + (kmax / f - kmin / f)
     return cells // n_cols, pair_col, birth, death
 
 
