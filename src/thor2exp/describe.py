@@ -320,21 +320,13 @@ def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, int
     :class:`FrameResult`: ``objects`` in id order, ``skipped`` = [(id, ObjectSkip)] (EmptyMask, NoValidDepth,
     TooFewPoints, DegenerateGeometry, RasterOverflow, ExtentOverflow, EmptyDiagram).
     """
-    rgb, depth_m, labels = check_frame(rgb, depth_m, labels, intrinsics)
-    boxes = instance_boxes(labels)
-    if instance_ids is None:
-        ids: Sequence[int] = sorted(boxes)
-    else:
-        ids = [int(k) for k in instance_ids]
-        bad = [k for k in ids if k <= 0]
-        if bad:
-            raise FrameInputError(f"instance_ids must be label values > 0 (0 is background), got {bad}")
+    rgb, depth_m, labels, boxes, ids = frame_plan(rgb, depth_m, labels, intrinsics, instance_ids)
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise FrameInputError(f"threads={threads!r} must be an integer >= 1")
 
     def one(k: int) -> ObjectDescriptor | ObjectSkip:
         if k not in boxes:
-            return EmptyMask(f"instance {k} has no pixel in the label image", instance_id=k)
+            return missing_instance(k)
         # The whole frame as the window (no copy); FrameDescriber ships cropped windows, with the same result.
         window = FrameWindow(rgb, depth_m, labels, (0, 0), labels.shape, boxes[k])
         return describe_window(window, k, intrinsics, params, palette)
@@ -342,17 +334,47 @@ def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, int
     if threads > 1 and len(ids) > 1:
         from concurrent.futures import ThreadPoolExecutor
 
-        # Largest objects first (bounding-box area as the size proxy) balances the workers; results are
-        # collected back in id order, so the output does not depend on the schedule.
-        def area(k: int) -> int:
-            b = boxes.get(k)
-            return 0 if b is None else (b[1] - b[0]) * (b[3] - b[2])
-
         with ThreadPoolExecutor(max_workers=min(threads, len(ids))) as pool:
-            futures = {i: pool.submit(one, ids[i]) for i in sorted(range(len(ids)), key=lambda i: -area(ids[i]))}
+            futures = {i: pool.submit(one, ids[i]) for i in largest_first(ids, boxes)}
             outcomes = [futures[i].result() for i in range(len(ids))]
     else:
         outcomes = [one(k) for k in ids]
+    return frame_result(ids, outcomes)
+
+
+# -- the per-frame bookkeeping shared with thor2exp.describer.FrameDescriber ----------------------------------------
+def frame_plan(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
+               instance_ids: Iterable[int] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                             dict[int, tuple[int, int, int, int]], list[int]]:
+    """Checked frame arrays, the instances' bounding boxes and the ids to describe (default: all, ascending)."""
+    rgb, depth_m, labels = check_frame(rgb, depth_m, labels, intrinsics)
+    boxes = instance_boxes(labels)
+    if instance_ids is None:
+        return rgb, depth_m, labels, boxes, sorted(boxes)
+    ids = [int(k) for k in instance_ids]
+    bad = [k for k in ids if k <= 0]
+    if bad:
+        raise FrameInputError(f"instance_ids must be label values > 0 (0 is background), got {bad}")
+    return rgb, depth_m, labels, boxes, ids
+
+
+def missing_instance(k: int) -> EmptyMask:
+    """The skip of a requested id that has no pixel in the label image."""
+    return EmptyMask(f"instance {k} has no pixel in the label image", instance_id=k)
+
+
+def largest_first(ids: Sequence[int], boxes: dict[int, tuple[int, int, int, int]]) -> list[int]:
+    """Positions into ``ids``, largest bounding-box area first (absent ids last): the order that keeps parallel
+    workers evenly loaded. Results are collected back in id order, so the output does not depend on it."""
+    def area(k: int) -> int:
+        b = boxes.get(k)
+        return 0 if b is None else (b[1] - b[0]) * (b[3] - b[2])
+
+    return sorted(range(len(ids)), key=lambda i: -area(ids[i]))
+
+
+def frame_result(ids: Sequence[int], outcomes: Sequence[ObjectDescriptor | ObjectSkip]) -> FrameResult:
+    """The :class:`FrameResult` of per-id outcomes (in id order)."""
     objects = [o for o in outcomes if isinstance(o, ObjectDescriptor)]
     skipped = [(k, o) for k, o in zip(ids, outcomes) if isinstance(o, ObjectSkip)]
     return FrameResult(objects=objects, skipped=skipped)

@@ -35,10 +35,11 @@ from typing import Any, Iterable
 import numpy as np
 
 from .camera import Intrinsics
-from .describe import DescribeParams, FrameResult, ObjectDescriptor, describe_frame, describe_window
-from .errors import EmptyMask, ObjectSkip, Thor2Error
-from .geometry import FrameWindow, instance_boxes, object_window
-from .geometry._checks import FrameInputError, check_frame
+from .describe import (DescribeParams, FrameResult, ObjectDescriptor, describe_frame, describe_window, frame_plan,
+                       frame_result, largest_first, missing_instance)
+from .errors import ObjectSkip, Thor2Error
+from .geometry import FrameWindow, object_window
+from .geometry._checks import FrameInputError
 
 __all__ = ["FrameDescriber", "DescriberError"]
 
@@ -190,15 +191,7 @@ class FrameDescriber:
             raise DescriberError("this FrameDescriber is closed; create a new one")
         if self.workers == 1:
             return describe_frame(rgb, depth_m, labels, intrinsics, self.params, self.palette, instance_ids)
-        rgb, depth_m, labels = check_frame(rgb, depth_m, labels, intrinsics)
-        boxes = instance_boxes(labels)
-        if instance_ids is None:
-            ids = sorted(boxes)
-        else:
-            ids = [int(k) for k in instance_ids]
-            bad = [k for k in ids if k <= 0]
-            if bad:
-                raise FrameInputError(f"instance_ids must be label values > 0 (0 is background), got {bad}")
+        rgb, depth_m, labels, boxes, ids = frame_plan(rgb, depth_m, labels, intrinsics, instance_ids)
         if self._pool is None:
             self._start()
         pool = self._pool
@@ -206,17 +199,11 @@ class FrameDescriber:
         outcomes: list[ObjectDescriptor | ObjectSkip | None] = [None] * len(ids)
         futures: dict[int, Future] = {}
         compat = self.params.cloud.boundary_compat
-
-        def area(k: int) -> int:
-            b = boxes[k]
-            return (b[1] - b[0]) * (b[3] - b[2])
-
         try:
-            # Largest objects first (box area as the size proxy) keeps the workers evenly loaded.
-            for i in sorted(range(len(ids)), key=lambda i: -area(ids[i]) if ids[i] in boxes else 0):
+            for i in largest_first(ids, boxes):
                 k = ids[i]
                 if k not in boxes:
-                    outcomes[i] = EmptyMask(f"instance {k} has no pixel in the label image", instance_id=k)
+                    outcomes[i] = missing_instance(k)
                     continue
                 window = object_window(rgb, depth_m, labels, boxes[k], compat)
                 futures[i] = pool.submit(_describe_task, window, k, intrinsics)
@@ -226,6 +213,4 @@ class FrameDescriber:
             self._drop_pool()
             raise DescriberError("a worker process of the FrameDescriber died (killed, or out of memory) while "
                                  "describing this frame; the next call starts a fresh pool") from None
-        objects = [o for o in outcomes if isinstance(o, ObjectDescriptor)]
-        skipped = [(k, o) for k, o in zip(ids, outcomes) if isinstance(o, ObjectSkip)]
-        return FrameResult(objects=objects, skipped=skipped)
+        return frame_result(ids, outcomes)
