@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -288,10 +289,6 @@ def digitize_uniform(x: np.ndarray, grid: np.ndarray, right: bool = False) -> np
     return _digitize_rows(x.reshape(1, -1), np.asarray(grid).reshape(1, -1), right).reshape(x.shape)
 
 
-_ARANGE: dict[int, np.ndarray] = {}
-_KERNELS: dict[int, np.ndarray] = {}
-
-
 def _linspace_rows(start: np.ndarray, stop: np.ndarray, n: int) -> np.ndarray:
     """(R, n) rows ``np.linspace(start[i], stop[i], n)``, bit for bit, n >= 2.
 
@@ -302,19 +299,23 @@ def _linspace_rows(start: np.ndarray, stop: np.ndarray, n: int) -> np.ndarray:
     step = (stop - start) / (n - 1)
     if not (np.isfinite(step).all() and (step != 0).all()):
         return np.stack([np.linspace(a, b, n) for a, b in zip(start, stop)])
-    ar = _ARANGE.get(n)
-    if ar is None:
-        ar = _ARANGE[n] = np.arange(0, n, dtype=np.float64)
-    g = ar * step[:, None]
+    g = _arange(n) * step[:, None]
     g += start[:, None]
     g[:, -1] = stop
     return g
 
 
+@lru_cache(maxsize=8)
+def _arange(n: int) -> np.ndarray:
+    a = np.arange(0, n, dtype=np.float64)
+    a.setflags(write=False)
+    return a
+
+
+@lru_cache(maxsize=8)
 def _kernel(size: int) -> np.ndarray:
-    k = _KERNELS.get(size)
-    if k is None:
-        k = _KERNELS[size] = np.ones((size, size), dtype=np.uint8)
+    k = np.ones((size, size), dtype=np.uint8)
+    k.setflags(write=False)
     return k
 
 
@@ -381,7 +382,8 @@ def _raster_counts(uv: np.ndarray, params: ViewParams) -> tuple[np.ndarray, list
 def _footprint(uv: np.ndarray, params: ViewParams) -> float:
     """:func:`footprint_angle` of the (2, N) coordinates ``uv`` (row 0 = u, row 1 = v).
 
-    Exactly the raster of the full-size algorithm (:func:`_footprint_full`), restricted to a window:
+    Exactly the raster of the full-size algorithm (THOR's: digitize on both linspace grids, dots on a white
+    n x n image, erode, inverse threshold, contours; ``tests/vn_reference.py``), restricted to a window:
 
     * the pixel of each point: both rows at once, exact (:func:`_raster_counts`);
     * erode(255 − dots) then the inverse threshold equals ``dilate(dots)`` (the rectangular kernel, anchor and
@@ -401,8 +403,8 @@ def _footprint(uv: np.ndarray, params: ViewParams) -> float:
                              f"{params.raster_above} (units of the VN frame)", extent=ext)
     c_lo, c_hi = kmin[0], kmax[0]
     r_lo, r_hi = n - kmax[1], n - kmin[1]  # row = n - digitize(v)
-    if r_hi >= n:  # pragma: no cover (a v below its own grid: not for finite input); keep the original behaviour
-        return _footprint_full(uv[0], uv[1], params)
+    # Every v is >= its grid's start (min v - below), so digitize(v) >= 1 and every row < n.
+    assert r_hi < n
     m = params.erode_size + 1  # the dilation reaches < erode_size pixels from a dot
     r0, r1 = max(r_lo - m, 0), min(r_hi + m + 1, n)
     c0, c1 = max(c_lo - m, 0), min(c_hi + m + 1, n)
@@ -424,26 +426,6 @@ def _rect_angle(contours) -> float:
     else:
         best = contours[int(np.argmax([cv2.contourArea(c) for c in contours]))]
     (_, _), (w, h), angle = cv2.minAreaRect(best)
-    return float(angle) if h < w else -(90.0 - float(angle))
-
-
-def _footprint_full(u: np.ndarray, v: np.ndarray, params: ViewParams = ViewParams()) -> float:
-    """The literal full-raster footprint algorithm (the reference for :func:`_footprint`; used in the tests)."""
-    n = params.raster_size
-    ug = np.linspace(u.min() - params.raster_below, u.min() + params.raster_above, n)
-    vg = np.linspace(v.min() - params.raster_below, v.min() + params.raster_above, n)
-    col = digitize_uniform(u, ug)
-    if col.max() >= n:
-        raise RasterOverflow(f"footprint longer than the raster: extent {float(u.max() - u.min()):.4f} >= "
-                             f"{params.raster_above} (units of the VN frame)", extent=float(u.max() - u.min()))
-    row = n - digitize_uniform(v, vg)
-    img = np.full((n, n), 255, dtype=np.uint8)
-    img[row, col] = 0
-    img = cv2.erode(img, np.ones((params.erode_size, params.erode_size), dtype=np.uint8))
-    _, img = cv2.threshold(img, params.threshold, 255, cv2.THRESH_BINARY_INV)
-    contours, _ = cv2.findContours(img, cv2.RETR_TREE, cv2.CHAIN_APPROX_NONE)
-    areas = [cv2.contourArea(c) for c in contours]
-    (_, _), (w, h), angle = cv2.minAreaRect(contours[int(np.argmax(areas))])
     return float(angle) if h < w else -(90.0 - float(angle))
 
 
