@@ -45,7 +45,7 @@ class ToyStage:
     version: int = 1
 
     def key_inputs(self) -> KeyInputs:
-        return KeyInputs(config=self.params, upstream="colornet-abc", manifest=[["in/a.txt", 10, 123]])
+        return KeyInputs(config=self.params, upstream="colornet-abc", shared_inputs=[["in/a.txt", 10, 123]])
 
     def units(self) -> list[str]:
         return [f"u{i:03d}" for i in range(self.n_units)]
@@ -306,18 +306,18 @@ def test_a_unit_written_twice_keeps_the_first_copy(tmp_path):
 
 
 def test_checksum_pass_rereads_only_changed_files(tmp_path, monkeypatch):
-    import thor2exp.data.cache as cache_mod
+    import thor2exp.cache.core as cache_mod
 
     r = prepare(ToyStage(), tmp_path, progress=False)
     assert (r.path / "verified.json").is_file()
     n = {"crc": 0}
-    real = cache_mod._crc32_file
+    real = cache_mod.crc32_file
 
     def counting(p, *a, **k):
         n["crc"] += 1
         return real(p, *a, **k)
 
-    monkeypatch.setattr(cache_mod, "_crc32_file", counting)
+    monkeypatch.setattr(cache_mod, "crc32_file", counting)
     assert prepare(ToyStage(), tmp_path, progress=False).hit and n["crc"] == 0
     assert prepare(ToyStage(), tmp_path, verify="full", progress=False).hit and n["crc"] == 7 * 3
     # an in-place alteration changes the mtime: only that unit is re-read, found corrupt, rebuilt

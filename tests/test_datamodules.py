@@ -13,13 +13,13 @@ import yaml
 
 from fabricate import make_synthetic_library, write_rgb_png, write_u16_png, write_u8_png
 from thor2exp.camera import Intrinsics
-from thor2exp.data import cache
+from thor2exp import cache
 from thor2exp.data.datamodules import (EvalDataModule, SyntheticLibraryDataModule, describe_params,
                                        make_dataloader)
 from thor2exp.data.library import layer_features
 from thor2exp.data.stages import SyntheticDescriptorStage
 from thor2exp.descriptors import tops_vector
-from thor2exp.errors import ConfigError
+from thor2exp.errors import CacheError, ConfigError
 
 BOXES = (("red_box", (0.10, 0.06, 0.04), (200, 30, 30)),
          ("blue_slab", (0.12, 0.12, 0.02), (40, 60, 210)),
@@ -201,7 +201,7 @@ def test_bad_arguments_fail_clearly(synth):
     with pytest.raises(ConfigError, match="batch_size"):
         make_dataloader(torch.utils.data.TensorDataset(torch.zeros(3)), 0)
     dm = SyntheticLibraryDataModule(str(synth["lib"]), str(synth["root"] / "empty_cache"))
-    with pytest.raises(cache.CacheError, match="prepare_data"):
+    with pytest.raises(CacheError, match="prepare_data"):
         dm.setup()  # setup never computes
 
 

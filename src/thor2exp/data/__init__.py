@@ -17,7 +17,7 @@ from .ycb import YCB_TO_UWIS_ALIASES, YCBRealReader, select_fraction
 # --- end readers ----------------------------------------------------------------------------------------------
 
 # --- descriptor cache, training library, DataModules (area `cache`) -------------------------------------------
-from .cache import (CacheEntry, CacheStage, CacheWarning, ChunkedArray, KeyInputs, PrepareReport, UnitResult,
+from ..cache import (CacheEntry, CacheStage, CacheWarning, ChunkedArray, KeyInputs, PrepareReport, UnitResult,
                     open_entry, parse_shard, prepare)
 from .library import SplitParams, layer_features, library_rows, split_library
 from .stages import FrameDescriptorStage, SyntheticDescriptorStage

@@ -33,6 +33,9 @@ from ..runinfo import atomic_write_text, write_run_info
 
 __all__ = ["run_prepare", "stage_from_config"]
 
+#: skipped objects printed per reason (all of them go into prepare_summary.json)
+SKIP_EXAMPLES = 3
+
 _APP_KEYS = ("dataset", "descriptor", "colornet", "cache_dir", "workers", "shard", "strict", "verify",
              "assemble_only", "progress", "frames_per_unit", "hydra")
 _SYNTHETIC_TARGETS = ("synthetic", "thor2exp.data.synthetic.SyntheticLibrary")
@@ -71,6 +74,7 @@ def run_prepare(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     colour network and the descriptor entry), descriptors, skipped objects by reason, seconds.
     """
     from .datamodules import prepare_stage
+    from .stages import excluded_objects, skip_examples
 
     t0 = time.perf_counter()
     c = dict(to_plain(cfg) or {})
@@ -95,13 +99,18 @@ def run_prepare(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         key = params_key(stage.colornet)
         entries.insert(0, {"stage": "colornet", "key": key, "path": str(Path(stage.colornet_dir) / key),
                            "complete": True})
+    excluded = excluded_objects(report.path)
     summary = {
         "entries": entries,
         "descriptors": report.n_records,
         "skipped": report.skips.total,
         "skipped_by_reason": dict(sorted(report.skips.by_reason.items())),
+        "skipped_examples": skip_examples(excluded, SKIP_EXAMPLES),
+        "skipped_objects": excluded,
         "units": {"total": report.units_total, "computed": report.units_computed, "reused": report.units_reused,
-                  "rebuilt": report.units_rebuilt, "missing": report.units_missing},
+                  "rebuilt": report.units_rebuilt, "inputs_changed": report.units_stale,
+                  "missing": report.units_missing},
+        "inputs_changed": dict(report.stale),
         "complete": report.complete,
         "shard": list(report.shard) if report.shard else None,
         "seconds": round(time.perf_counter() - t0, 3),
@@ -113,6 +122,8 @@ def run_prepare(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
 
 
 def _format_summary(s: Mapping[str, Any]) -> str:
+    from .stages import describe_excluded
+
     rows: list[tuple[str, str]] = []
     for e in s["entries"]:
         state = "complete" if e["complete"] else "INCOMPLETE (other shards pending)"
@@ -120,9 +131,18 @@ def _format_summary(s: Mapping[str, Any]) -> str:
         rows.append(("", e["path"]))
     u = s["units"]
     rows.append(("units", f"{u['total']} (computed {u['computed']}, reused {u['reused']}, rebuilt {u['rebuilt']}, "
-                          f"missing {u['missing']})"))
+                          f"inputs changed {u['inputs_changed']}, missing {u['missing']})"))
+    for unit, why in list(s.get("inputs_changed", {}).items())[:SKIP_EXAMPLES]:
+        rows.append(("", f"recomputed {unit}: {why}"))
     rows.append(("descriptors", str(s["descriptors"])))
     reasons = ", ".join(f"{r}={n}" for r, n in s["skipped_by_reason"].items()) or "none"
     rows.append(("skipped", f"{s['skipped']} ({reasons})"))
+    for reason, examples in s.get("skipped_examples", {}).items():
+        n = s["skipped_by_reason"].get(reason, len(examples))
+        rows.append(("", f"{reason} ({n}), e.g.:"))
+        for x in examples:
+            rows.append(("", f"  {describe_excluded(x)}"))
+    if s.get("skipped_objects"):
+        rows.append(("", "every skipped object: skipped_objects in prepare_summary.json"))
     rows.append(("seconds", f"{s['seconds']:.1f}"))
     return "thor2-prepare summary\n" + "\n".join(f"  {k:<12} {v}" for k, v in rows)

@@ -1,6 +1,6 @@
 """Lightning DataModules over the descriptor cache: the M1 / M2 training libraries and the evaluation set.
 
-``prepare_data()`` computes (the cache, :func:`thor2exp.data.cache.prepare`), ``setup()`` only loads
+``prepare_data()`` computes (the cache, :func:`thor2exp.cache.prepare`), ``setup()`` only loads
 (memory-mapped). Constructors take plain values only (strings, numbers, mappings), so a checkpoint's
 hyper-parameters rebuild the module without Hydra; parameter mappings are validated at construction
 (a misspelt key raises :class:`~thor2exp.errors.ConfigError`).
@@ -27,8 +27,8 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, S
 
 from ..config import build_params
 from ..errors import ConfigError, SkipCounter
-from . import cache as cache_mod
-from .cache import CacheEntry, ChunkedArray, PrepareReport
+from .. import cache as cache_mod
+from ..cache import CacheEntry, ChunkedArray, PrepareReport
 from .library import (DESCRIPTOR_KINDS, LibraryRows, SplitParams, feature_dim, label_counts, layer_features,
                       library_rows, split_library)
 from .stages import FrameDescriptorStage, SyntheticDescriptorStage
@@ -78,13 +78,33 @@ def colornet_dir(cache_dir: str | Path) -> Path:
 def prepare_stage(stage: Any, cache_dir: str | Path, *, workers: int = 1, shard: str | None = None,
                   progress: bool = True, verify: str = "checksum", compute: bool = True) -> PrepareReport:
     """Build the stage's colour network (once, in this process, before any worker starts), then
-    :func:`thor2exp.data.cache.prepare` the stage's entry."""
+    :func:`thor2exp.cache.prepare` the stage's entry."""
     if getattr(stage, "colornet", None) is not None:
         from ..color import get_or_build
 
         get_or_build(stage.colornet, stage.colornet_dir)
-    return cache_mod.prepare(stage, cache_dir, workers=workers, shard=shard, progress=progress, verify=verify,
-                             compute=compute)
+    report = cache_mod.prepare(stage, cache_dir, workers=workers, shard=shard, progress=progress, verify=verify,
+                               compute=compute)
+    check_strict(stage, report.path)
+    return report
+
+
+def check_strict(stage: Any, entry_path: str | Path) -> None:
+    """With ``stage.strict``, an entry (new or reused) holding skips that strict mode raises for (corrupt inputs;
+    for frame datasets also empty masks and unknown classes) is a :class:`~thor2exp.errors.DatasetError`
+    naming the files. A lenient run may have cached them; strict must not silently reuse that entry."""
+    from ..errors import DatasetError
+    from .stages import describe_excluded, strict_violations
+
+    bad = strict_violations(stage, entry_path)
+    if not bad:
+        return
+    files = list(dict.fromkeys(str(x.get("file") or "?") for x in bad))
+    shown = "; ".join(describe_excluded(x) for x in bad[:5]) + (f"; ... ({len(bad) - 5} more)" if len(bad) > 5 else "")
+    raise DatasetError(files[0], f"strict=true, but the cache entry {entry_path} holds {len(bad)} skipped object(s) "
+                                 f"from {len(files)} file(s) strict mode does not accept ({shown}). Fix or replace "
+                                 f"those files (their units are then recomputed), or run with strict=false to "
+                                 f"count and skip them")
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -341,6 +341,23 @@ class FrameReader(abc.ABC):
         files.extend(self._extra_files())
         return file_manifest(sorted(set(files)), root=self.root)
 
+    def frame_files(self, frame_id: str) -> list[Path]:
+        """The input files of one frame (for manifests and for naming a skipped object's frame)."""
+        return list(self._frame_files(frame_id))
+
+    def frame_manifest(self, frame_ids: Sequence[str]) -> list[tuple[str, int, int]]:
+        """(path relative to root, size, mtime_ns) of the input files of ``frame_ids``, sorted (per-unit cache
+        inputs: a changed file invalidates only the cache units of its frames)."""
+        files: list[Path] = []
+        for fid in frame_ids:
+            files.extend(self._frame_files(fid))
+        return file_manifest(sorted(set(files)), root=self.root)
+
+    def shared_manifest(self) -> list[tuple[str, int, int]]:
+        """(path relative to root, size, mtime_ns) of the root-level files every frame depends on (class lists,
+        dataset manifests), sorted."""
+        return file_manifest(sorted(set(self._extra_files())), root=self.root)
+
     def report(self) -> str:
         """One line summarising the skipped objects so far."""
         return f"{self.dataset}: {len(self)} frames; {self.skips.summary()}"

@@ -30,9 +30,11 @@ import numpy as np
 from ..describe import DESCRIBE_VERSION
 from ..config import to_plain
 from ..errors import ConfigError, CorruptInput, ObjectSkip, SkipCounter
-from .cache import KeyInputs, UnitResult
+from ..cache import KeyInputs, UnitResult
+from ..hashing import file_manifest
 
-__all__ = ["SyntheticDescriptorStage", "FrameDescriptorStage", "DESCRIPTOR_DTYPE", "frame_groups", "frame_units"]
+__all__ = ["SyntheticDescriptorStage", "FrameDescriptorStage", "DESCRIPTOR_DTYPE", "frame_groups", "frame_units",
+           "resolved_dataset_config", "excluded_objects", "strict_violations", "skip_examples"]
 
 #: dtype of the cached persistence images and colour embeddings.
 DESCRIPTOR_DTYPE = np.float32
@@ -144,12 +146,38 @@ class SyntheticDescriptorStage(_LazyStage):
         lib = self.library()
         return lib.objects if self.objects is None else tuple(lib.object(n) for n in self.objects)
 
+    #: skip reasons that a strict computation raises for: a reused entry holding them fails under ``strict``
+    strict_reasons = ("corrupt_input",)
+
     def key_inputs(self) -> KeyInputs:
+        """Key config = the resolved describe parameters, objects, view set and dtype. Inputs: every unit reads
+        ``library.json`` (shared); unit ``o<c>_p<b>`` reads the rgb / depth files of its views and its
+        object's ``COMPLETE`` marker, so a changed view file recomputes only its (object, polar) unit."""
+        from .synthetic import view_paths
+
         lib = self.library()
-        config = {"describe": self.describe, "objects": [o.name for o in self._objects()],
+        objs = self._objects()
+        config = {"describe": self.describe, "objects": [o.name for o in objs],
                   "view_set": self.view_set, "dtype": np.dtype(DESCRIPTOR_DTYPE).name}
+        vs = lib.view_set(self.view_set)
+        azimuths, polars = sorted(vs.azimuths), sorted(vs.polars)
+        root = Path(self.root)
+        per_unit: dict[str, Any] = {}
+        for o in objs:
+            marker = root / "views" / o.name / "COMPLETE"
+            extra = [marker] if marker.is_file() else []
+            for b in polars:
+                files = list(extra)
+                for a in azimuths:
+                    for p in view_paths(root, o.name, a, b):
+                        if not p.is_file():
+                            from ..errors import DatasetError
+
+                            raise DatasetError(p, f"missing view file of {o.name!r} (a={a}, b={b})")
+                        files.append(p)
+                per_unit[f"o{o.class_id:03d}_p{b:03d}"] = file_manifest(files, root=root)
         return KeyInputs(config=config, upstream=_colornet_key(self.colornet),
-                         manifest=lib.manifest([o.name for o in self._objects()], self.view_set))
+                         shared_inputs=file_manifest([root / "library.json"], root=root), unit_inputs=per_unit)
 
     def units(self) -> list[str]:
         polars = sorted(self.library().view_set(self.view_set).polars)
@@ -171,6 +199,8 @@ class SyntheticDescriptorStage(_LazyStage):
         meta: list[tuple[int, int, int, int]] = []
         skips = SkipCounter()
         excluded: list[dict[str, Any]] = []
+        from .synthetic import view_paths
+
         for a in azimuths:
             try:
                 view = lib.load_view(obj.name, a, polar)
@@ -180,14 +210,14 @@ class SyntheticDescriptorStage(_LazyStage):
                 skip = CorruptInput(str(e), object=obj.name, azimuth=a, polar=polar)
                 skips.add(skip, object=obj.name)
                 excluded.append({"object": obj.name, "azimuth": a, "polar": polar, "reason": skip.reason,
-                                 "message": str(e)})
+                                 "message": str(e), "file": e.path})
                 continue
             try:
                 out = describe_synthetic_view(view.rgb, view.depth_m, view.intrinsics, self.describe, palette=palette)
             except ObjectSkip as e:
                 skips.add(e, object=obj.name)
                 excluded.append({"object": obj.name, "azimuth": a, "polar": polar, "reason": e.reason,
-                                 "message": str(e)})
+                                 "message": str(e), "file": str(view_paths(Path(self.root), obj.name, a, polar)[1])})
                 continue
             for flip, d in enumerate(out):
                 aug = flip if getattr(d, "augmentation", None) is None else int(d.augmentation)
@@ -285,12 +315,19 @@ class FrameDescriptorStage(_LazyStage):
             self._group_cache = frame_units(self.reader().frame_ids(), self.frames_per_unit)
         return self._group_cache
 
+    #: skip reasons that a strict reader / computation raises for (a reused entry holding them fails under strict)
+    strict_reasons = ("corrupt_input", "empty_mask", "unknown_class")
+
     def key_inputs(self) -> KeyInputs:
+        """Key config = the resolved dataset parameters (:func:`resolved_dataset_config`: every spelling of one
+        setting gives one key), the class list, the resolved describe parameters and dtype. Inputs: the
+        reader's root-level files are shared; each unit reads the files of its frames."""
         r = self.reader()
-        cfg = _key_dataset_config(self.dataset)
-        config = {"dataset": cfg, "reader": type(r).__name__, "classes": list(r.classes),
-                  "describe": self.describe, "dtype": np.dtype(DESCRIPTOR_DTYPE).name}
-        return KeyInputs(config=config, upstream=_colornet_key(self.colornet), manifest=r.manifest())
+        config = {"dataset": resolved_dataset_config(self.dataset, r), "reader": type(r).__name__,
+                  "classes": list(r.classes), "describe": self.describe, "dtype": np.dtype(DESCRIPTOR_DTYPE).name}
+        per_unit = {u: r.frame_manifest(fids) for u, (_, fids) in self._units().items()}
+        return KeyInputs(config=config, upstream=_colornet_key(self.colornet), shared_inputs=r.shared_manifest(),
+                         unit_inputs=per_unit)
 
     def units(self) -> list[str]:
         return list(self._units())
@@ -314,25 +351,39 @@ class FrameDescriptorStage(_LazyStage):
         objects: list[dict[str, Any]] = []
         excluded: list[dict[str, Any]] = []
 
+        from .frames import FrameDecodeError, record_skips
+
+        def frame_file(fid: str) -> str | None:
+            files = reader.frame_files(fid)
+            return str(files[0]) if files else None
+
         def exclude(fid, tags, inst, cname, skip: ObjectSkip):
             skips.add(skip, dataset=tags.get("dataset", "?"), **{k: tags[k] for k in _COND_KEYS if k in tags})
             excluded.append({"frame_id": fid, "instance_id": inst, "class_name": cname, "reason": skip.reason,
-                             "count": 1, "message": str(skip), "tags": tags})
+                             "count": 1, "message": str(skip), "tags": tags, "file": frame_file(fid)})
 
         for fid in fids:
             local = SkipCounter()
-            frame = reader.load_or_skip(fid, local)  # strict readers raise; lenient ones count
+            bad_file = None
+            try:  # strict readers raise; lenient ones count (as FrameReader.load_or_skip)
+                frame = reader.load(fid)
+                record_skips(local, frame)
+            except FrameDecodeError as e:
+                if self.strict:
+                    raise
+                bad_file = e.path  # the file that failed to decode; load_or_skip counts it per annotated object
+                frame = reader.load_or_skip(fid, local)
             skips.merge(local)
             if frame is None:  # undecodable frame: counted once per annotated object
                 excluded.append({"frame_id": fid, "instance_id": None, "class_name": None, "reason": "corrupt_input",
                                  "count": local.total, "message": local.examples.get("corrupt_input", ""),
-                                 "tags": {"dataset": reader.dataset}})
+                                 "tags": {"dataset": reader.dataset}, "file": bad_file or frame_file(fid)})
                 continue
             tags = _plain(dict(frame.tags))
             for skip in frame.skipped:  # empty masks, unknown classes (already counted by load_or_skip)
                 excluded.append({"frame_id": fid, "instance_id": skip.context.get("instance"),
                                  "class_name": skip.context.get("name"), "reason": skip.reason, "count": 1,
-                                 "message": str(skip), "tags": tags})
+                                 "message": str(skip), "tags": tags, "file": frame_file(fid)})
             fi = len(frames)
             frames.append({"frame_id": fid, "tags": tags, "ignored": {str(k): v for k, v in frame.ignored.items()}})
             ids = sorted(frame.instances)
@@ -378,15 +429,104 @@ def _file_digest(value: Any) -> Any:
     return {"value": stable_hash(value)}
 
 
-def _key_dataset_config(dataset: Mapping[str, Any]) -> dict[str, Any]:
-    """The dataset config as it enters a cache key: without ``root`` (the manifest, relative to the root,
-    covers the data) and with side files (class maps, OCID-Ref) replaced by their content hashes."""
-    out = {}
-    for k, v in dataset.items():
+def resolved_dataset_config(dataset: Mapping[str, Any], reader: Any = None) -> dict[str, Any]:
+    """The dataset config as it enters a cache key: resolved, so that every spelling of one setting gives one key.
+
+    * ``_target_`` -> the reader's class path (``uwis`` and ``thor2exp.data.uwis.UWISReader`` are one reader);
+    * every constructor argument is present, defaults filled in from the reader's signature (an omitted key
+      and the key set to its default are one setting); an int given for a float default becomes a float;
+    * ``classes`` / ``aliases`` / ``ignored`` -> the reader's resolved class map (``ClassMap.to_dict()``) when
+      ``reader`` is given (``aliases: {}`` and ``aliases: null`` resolve alike);
+    * without ``root`` and ``strict`` (the per-unit input manifests, relative to the root, cover the data;
+      strict changes what raises, not what is stored);
+    * side files (class maps, OCID-Ref) replaced by their content hashes.
+    """
+    import inspect
+
+    from .frames import READER_TARGETS
+
+    cfg = dict(_plain(dict(dataset)))
+    target = cfg.pop("_target_", None)
+    by_path = {v.replace(":", "."): v for v in READER_TARGETS.values()}
+    spec = READER_TARGETS.get(target) or by_path.get(target)
+    out: dict[str, Any] = {"_target_": spec.replace(":", ".") if spec else target}
+    params: dict[str, Any] = {}
+    if reader is not None:
+        sig = inspect.signature(type(reader).__init__)
+        params = {n: p.default for n, p in sig.parameters.items()
+                  if n != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    for k in sorted(set(params) | set(cfg)):
         if k in ("root", "strict"):
             continue
+        default = params.get(k, inspect.Parameter.empty)
+        v = cfg.get(k, None if default is inspect.Parameter.empty else _plain(default))
+        if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
         out[k] = _file_digest(v) if k in _FILE_KEYS and v is not None else v
+    cmap = getattr(reader, "class_map", None)
+    if cmap is not None and hasattr(cmap, "to_dict"):
+        for k in ("classes", "aliases", "ignored"):
+            out.pop(k, None)
+        out["class_map_resolved"] = cmap.to_dict()
     return out
+
+
+def excluded_objects(entry_path: str | Path, units: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Every excluded (skipped) object recorded in the units of an entry folder, in unit order (units that do
+    not exist yet, e.g. other shards', are left out). Each item has ``reason``, ``message``, ``file`` (the
+    input file, where known) and the object's identity (``object``/``azimuth``/``polar`` or ``frame_id``/
+    ``instance_id``/``class_name``), plus ``unit``."""
+    import json
+
+    path = Path(entry_path)
+    if units is None:
+        try:
+            units = json.loads((path / "meta.json").read_text())["units"]
+        except (OSError, ValueError, KeyError):
+            units = sorted(p.name for p in (path / "units").iterdir() if not p.name.startswith(".")) \
+                if (path / "units").is_dir() else []
+    out = []
+    for u in units:
+        f = path / "units" / u / "extra.json"
+        if not (path / "units" / u / "unit.json").is_file():
+            continue
+        try:
+            extra = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        for x in extra.get("excluded", []):
+            out.append({**x, "unit": u})
+    return out
+
+
+def skip_examples(excluded: Sequence[Mapping[str, Any]], per_reason: int = 3) -> dict[str, list[dict[str, Any]]]:
+    """The first ``per_reason`` excluded objects of every reason (file, object, message), reasons sorted."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for x in excluded:
+        lst = out.setdefault(str(x.get("reason")), [])
+        if len(lst) < per_reason:
+            lst.append(dict(x))
+    return dict(sorted(out.items()))
+
+
+def describe_excluded(x: Mapping[str, Any]) -> str:
+    """One line naming an excluded object: its file, the object and the message."""
+    if "object" in x:
+        what = f"{x['object']} a={x.get('azimuth')} b={x.get('polar')}"
+    else:
+        what = f"frame {x.get('frame_id')}" + (f" instance {x['instance_id']}" if x.get("instance_id") is not None
+                                               else "") + (f" ({x['class_name']})" if x.get("class_name") else "")
+    return f"{x.get('file') or '?'}: {what}: {x.get('message', '')}"
+
+
+def strict_violations(stage: Any, entry_path: str | Path) -> list[dict[str, Any]]:
+    """The excluded objects of an entry that ``stage.strict`` forbids (its ``strict_reasons``); [] when lenient."""
+    if not getattr(stage, "strict", False):
+        return []
+    reasons = set(getattr(stage, "strict_reasons", ("corrupt_input",)))
+    return [x for x in excluded_objects(entry_path) if x.get("reason") in reasons]
+
+
 #: Frame tags that become skip-counter tags (conditions).
 _COND_KEYS = ("environment", "light", "occlusion", "camera", "category")
 
