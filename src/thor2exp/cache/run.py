@@ -252,7 +252,7 @@ def prepare(stage: CacheStage, cache_root: str | Path, *, workers: int = 1, shar
                       CacheWarning, stacklevel=2)
         for unit, _ in corrupt:
             shutil.rmtree(units_dir / unit, ignore_errors=True)
-    elif was_complete and len(records) != len(eid.units):
+    elif was_complete and len(records) + len(stale) != len(eid.units):
         complete_marker.unlink(missing_ok=True)
         warnings.warn(f"cache entry {eid.path}: marked complete but {len(eid.units) - len(records)} unit(s) are "
                       f"missing; recomputing them", CacheWarning, stacklevel=2)

@@ -100,7 +100,7 @@ def check_strict(stage: Any, entry_path: str | Path) -> None:
     if not bad:
         return
     files = list(dict.fromkeys(str(x.get("file") or "?") for x in bad))
-    shown = "; ".join(describe_excluded(x) for x in bad[:5]) + (f"; ... ({len(bad) - 5} more)" if len(bad) > 5 else "")
+    shown = "; ".join(describe_excluded(x) for x in bad[:3]) + (f"; ... ({len(bad) - 3} more)" if len(bad) > 3 else "")
     raise DatasetError(files[0], f"strict=true, but the cache entry {entry_path} holds {len(bad)} skipped object(s) "
                                  f"from {len(files)} file(s) strict mode does not accept ({shown}). Fix or replace "
                                  f"those files (their units are then recomputed), or run with strict=false to "

@@ -523,8 +523,9 @@ def strict_violations(stage: Any, entry_path: str | Path) -> list[dict[str, Any]
     """The excluded objects of an entry that ``stage.strict`` forbids (its ``strict_reasons``); [] when lenient."""
     if not getattr(stage, "strict", False):
         return []
-    reasons = set(getattr(stage, "strict_reasons", ("corrupt_input",)))
-    return [x for x in excluded_objects(entry_path) if x.get("reason") in reasons]
+    reasons = list(getattr(stage, "strict_reasons", ("corrupt_input",)))
+    bad = [x for x in excluded_objects(entry_path) if x.get("reason") in reasons]
+    return sorted(bad, key=lambda x: reasons.index(x["reason"]))  # stable: corrupt inputs first, in unit order
 
 
 #: Frame tags that become skip-counter tags (conditions).
