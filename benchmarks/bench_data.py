@@ -1,6 +1,6 @@
 """Descriptor cache and DataModules: pre-computation throughput and loading speed.
 
-* ``precompute``: descriptors per second computed by ``thor2exp.data.cache.prepare`` for synthetic views
+* ``precompute``: descriptors per second computed by ``thor2exp.cache.prepare`` for synthetic views
   (a fabricated library of 3 ray-cast boxes at THOR's 800 x 600 camera, 432 views x 4 flips; the real
   ``describe_synthetic_view``; TOPS only and TOPS + TOPS2 with the small 8³-grid test colour network), with
   1 and 2 worker processes (2 cores); best of 2 runs, every run's seconds in the row. Worker start-up
@@ -28,7 +28,8 @@ from benchmarks._util import peak_rss_mb, result
 
 def _fabricate_entry(root: Path, n_total: int, per_unit: int = 288, layers: int = 7):
     """Write a complete cache entry of random descriptors with the synthetic stage's array layout."""
-    from thor2exp.data import cache
+    from thor2exp import cache
+    from thor2exp.cache.core import write_json
 
     rng = np.random.default_rng(0)
     n_units = -(-n_total // per_unit)
@@ -51,13 +52,14 @@ def _fabricate_entry(root: Path, n_total: int, per_unit: int = 288, layers: int 
             "flip": (j % 4).astype(np.int8),
         }
         cache.write_unit(entry / "units", name, cache.UnitResult(arrays))
-    cache._write_json(entry / "meta.json", {**meta, "status": "complete"})
-    cache._write_json(entry / "COMPLETE", {"key": "bench"})
+    write_json(entry / "meta.json", {**meta, "status": "complete"})
+    write_json(entry / "COMPLETE", {"key": "bench"})
     return entry
 
 
 def _bench_load(quick: bool) -> list[dict]:
-    from thor2exp.data import cache
+    from thor2exp import cache
+    from thor2exp.cache.core import write_json
     from thor2exp.data.library import library_rows, stratified_split
 
     n_total = 10_000 if quick else 100_000

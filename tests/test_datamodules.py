@@ -76,9 +76,9 @@ def test_second_prepare_is_a_hit_and_keys_ignore_batch_size_workers_paths(synth,
     other = SyntheticLibraryDataModule(str(moved), str(tmp_path / "other_cache"), batch_size=128)
     assert entry_key(other) == synth["report"].key
     changed = SyntheticLibraryDataModule(str(synth["lib"]), str(synth["cache"]),
-                                         describe={"descriptors": {"max_layers": 6}})
+                                         descriptor={"descriptors": {"max_layers": 6}})
     assert entry_key(changed) != synth["report"].key
-    changed2 = SyntheticLibraryDataModule(str(synth["lib"]), str(synth["cache"]), describe={"view": {"scale": 2.0}})
+    changed2 = SyntheticLibraryDataModule(str(synth["lib"]), str(synth["cache"]), descriptor={"view": {"scale": 2.0}})
     assert entry_key(changed2) not in (synth["report"].key, entry_key(changed))
 
 
@@ -191,13 +191,13 @@ def test_shards_of_the_synthetic_stage_equal_the_unsharded_entry(synth, tmp_path
 
 def test_bad_arguments_fail_clearly(synth):
     with pytest.raises(ConfigError, match="tops2"):
-        SyntheticLibraryDataModule(str(synth["lib"]), str(synth["cache"]), descriptor="tops2")
+        SyntheticLibraryDataModule(str(synth["lib"]), str(synth["cache"]), features="tops2")
     with pytest.raises(ConfigError, match="view_set"):
         SyntheticLibraryDataModule(str(synth["lib"]), str(synth["cache"]), view_set="back")
     with pytest.raises(ConfigError, match="val_fractio"):
         SyntheticLibraryDataModule(str(synth["lib"]), str(synth["cache"]), split={"val_fractio": 0.1})
     with pytest.raises(ConfigError, match="max_layer"):
-        SyntheticLibraryDataModule(str(synth["lib"]), str(synth["cache"]), describe={"max_layer": 3})
+        SyntheticLibraryDataModule(str(synth["lib"]), str(synth["cache"]), descriptor={"max_layer": 3})
     with pytest.raises(ConfigError, match="batch_size"):
         make_dataloader(torch.utils.data.TensorDataset(torch.zeros(3)), 0)
     dm = SyntheticLibraryDataModule(str(synth["lib"]), str(synth["root"] / "empty_cache"))
@@ -309,7 +309,7 @@ def test_eval_records_carry_ground_truth_conditions_and_view_facts(scenes):
     assert (r.frame_id, r.instance_id, r.class_name, r.class_id) == ("41/000000", 1, "mug", 0)
     assert r.tags["environment"] == "warehouse" and r.tags["light"] == 1 and r.tags["occlusion"] == "none"
     assert {rec.tags["environment"] for rec in dm.records} == {"warehouse", "lounge"}
-    assert r.view is not None and set(r.view["model_sets"]) <= {"front", "side", "top"}
+    assert r.view is not None and set(r.view.model_sets) <= {"front", "side", "top"}
     assert [rec.index for rec in dm.records] == list(range(6))
     assert dm.class_names == ("mug", "bowl")
 
@@ -378,7 +378,7 @@ def test_tops2_library_interleaves_and_shares_the_entry_with_m1(synth, small_net
     from thor2exp.descriptors import tops2_vector
 
     cache_dir = _with_net(tmp_path / "c2", small_net)
-    m2 = SyntheticLibraryDataModule(str(synth["lib"]), cache_dir, view_set="top", layers=3, descriptor="tops2",
+    m2 = SyntheticLibraryDataModule(str(synth["lib"]), cache_dir, view_set="top", layers=3, features="tops2",
                                     colornet=small_net["params"], batch_size=8)
     m2.prepare_data()
     assert m2.prepare_report.key != synth["report"].key  # the colour network's key enters
@@ -396,7 +396,7 @@ def test_tops2_library_interleaves_and_shares_the_entry_with_m1(synth, small_net
                                       ref.astype(np.float32))
         k = int(e.small("n_layers")[row])
         assert np.all(emb[row][k:] == 0) and np.all(imgs[row][k:] == 1)  # A14 padding
-    m1 = SyntheticLibraryDataModule(str(synth["lib"]), cache_dir, view_set="top", layers=3, descriptor="tops",
+    m1 = SyntheticLibraryDataModule(str(synth["lib"]), cache_dir, view_set="top", layers=3, features="tops",
                                     colornet=small_net["params"])
     m1.prepare_data()
     assert m1.prepare_report.hit and m1.prepare_report.key == m2.prepare_report.key

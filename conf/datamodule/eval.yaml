@@ -4,9 +4,9 @@ _target_: thor2exp.data.datamodules.EvalDataModule
 _recursive_: false       # pass the dataset / descriptor / colornet configs as values, not objects
 dataset: ${dataset}
 cache_dir: ${cache_dir}
-describe: ${descriptor}
+descriptor: ${descriptor}  # the descriptor parameters (conf/descriptor/); enter the cache key
 colornet: ${colornet}
-layers: 7                  # the test-time descriptor length (THOR: always 7 layers)
+layers: 7                  # L of the test-time descriptors X_L, 1-based (THOR: always 7)
 batch_size: 256
 num_workers: 0
 prepare_workers: 1

@@ -5,9 +5,9 @@ _recursive_: false       # pass the dataset / descriptor / colornet configs as v
 root: ${dataset.root}
 cache_dir: ${cache_dir}
 view_set: front            # front | side | top | all (spec §5.1)
-layers: 7                  # l of X_l (THOR trains l = 1..7)
-descriptor: tops           # tops (M1) | tops2 (M2, needs colornet)
-describe: ${descriptor}
+layers: 7                  # L of X_L, 1-based (THOR trains L = 1..7)
+features: tops             # tops (M1) | tops2 (M2, needs colornet)
+descriptor: ${descriptor}  # the descriptor parameters (conf/descriptor/); enter the cache key
 colornet: ${colornet}
 split:
   mode: random             # random (the reference 80/20 stratified split) | view_grouped

@@ -22,6 +22,7 @@ import numpy as np
 
 from .camera import Intrinsics
 from .descriptors import DescriptorParams, compute_descriptors
+from .descriptors.features import layer_features
 from .errors import ConfigError, EmptyMask, ObjectSkip
 from .geometry import (
     CloudParams,
@@ -128,22 +129,22 @@ class ObjectDescriptor:
     view: ViewFacts | None
     augmentation: int | None = None
 
-    def tops(self, n_layers: int | None = None) -> np.ndarray:
-        """TOPS_L vector (1024·L,) float64 of the first L stored layers (L = max_layers by default)."""
-        L = len(self.images) if n_layers is None else int(n_layers)
-        if not 1 <= L <= len(self.images):
-            raise ValueError(f"n_layers must be in 1..{len(self.images)}, got {L}")
-        return self.images[:L].reshape(-1).copy()
+    def tops(self, layers: int | None = None) -> np.ndarray:
+        """TOPS_L vector (1024·L,) float64 of the first L stored layers (L = ``layers``, 1-based; default
+        max_layers), by :func:`thor2exp.descriptors.features.layer_features`."""
+        return layer_features(self.images, self._layers(layers), None, "tops", dtype=np.float64)
 
-    def tops2(self, n_layers: int | None = None) -> np.ndarray:
+    def tops2(self, layers: int | None = None) -> np.ndarray:
         """TOPS2_L vector: PI_0, E_0, PI_1, E_1, ... (A13), (L·(1024 + n_c·n_s_max),) float64."""
         if self.embeddings is None:
             raise ValueError("no colour embeddings: describe with a palette (colour network) to get TOPS2")
-        L = len(self.images) if n_layers is None else int(n_layers)
+        return layer_features(self.images, self._layers(layers), self.embeddings, "tops2", dtype=np.float64)
+
+    def _layers(self, layers: int | None) -> int:
+        L = len(self.images) if layers is None else int(layers)
         if not 1 <= L <= len(self.images):
-            raise ValueError(f"n_layers must be in 1..{len(self.images)}, got {L}")
-        parts = [np.concatenate([self.images[i].ravel(), self.embeddings[i].ravel()]) for i in range(L)]
-        return np.concatenate(parts)
+            raise ValueError(f"layers must be in 1..{len(self.images)}, got {L}")
+        return L
 
 
 @dataclass(frozen=True)

@@ -5,13 +5,18 @@
 hyper-parameters rebuild the module without Hydra; parameter mappings are validated at construction
 (a misspelt key raises :class:`~thor2exp.errors.ConfigError`).
 
-* :class:`SyntheticLibraryDataModule`: one view set (front / side / top, spec §5.1) and one layer count l;
-  batches ``(x, y)`` with x (B, D) float32 = X_l (spec §4.5 / A13 / A14) and y (B,) int64 class ids, a
+* :class:`SyntheticLibraryDataModule`: one view set (front / side / top, spec §5.1) and one layer count L;
+  batches ``(x, y)`` with x (B, D) float32 = X_L (spec §4.5 / A13 / A14) and y (B,) int64 class ids, a
   stratified train / validation split seeded apart from the training seed (spec §5.2).
 * :class:`EvalDataModule`: every evaluated object of a frame dataset with its 7-layer descriptors, view facts,
   ground truth and condition tags (:class:`EvalRecord`), and the excluded objects with their reason
   (:class:`ExcludedObject`); batches are dicts (see :meth:`EvalDataModule.test_dataloader`).
 * :func:`make_dataloader`: the one dataloader factory (batched gathers from the memory maps, seeded shuffling).
+
+Vocabulary (the same in every module and config): ``features`` = ``tops`` (M1) | ``tops2`` (M2);
+``descriptor`` = the descriptor parameters (``DescribeParams`` fields, the ``conf/descriptor/`` group);
+``layers`` = L of X_L (1-based); ``n_layers`` = an object's true slice count. X_L is assembled by
+:func:`thor2exp.descriptors.layer_features` only.
 """
 
 from __future__ import annotations
@@ -26,11 +31,12 @@ import torch
 from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
 
 from ..config import build_params
+from ..geometry import ViewFacts
 from ..errors import ConfigError, SkipCounter
 from .. import cache as cache_mod
 from ..cache import CacheEntry, ChunkedArray, PrepareReport
-from .library import (DESCRIPTOR_KINDS, LibraryRows, SplitParams, feature_dim, label_counts, layer_features,
-                      library_rows, split_library)
+from ..descriptors.features import FEATURES, feature_dim, layer_features
+from .library import LibraryRows, SplitParams, label_counts, library_rows, split_library
 from .stages import FrameDescriptorStage, SyntheticDescriptorStage
 
 __all__ = [
@@ -42,6 +48,7 @@ __all__ = [
     "SyntheticLibraryDataModule",
     "EvalDataModule",
     "describe_params",
+    "check_strict",
     "colornet_params",
     "prepare_stage",
 ]
@@ -141,23 +148,23 @@ def make_dataloader(dataset: Dataset, batch_size: int, *, shuffle: bool = False,
 
 
 class DescriptorDataset(Dataset):
-    """Training samples X_l of a cache entry: ``ds[i]`` -> (x (D,), y ()), ``ds.__getitems__(idx)`` -> (x (B, D), y (B,)).
+    """Training samples X_L of a cache entry: ``ds[i]`` -> (x (D,), y ()), ``ds.__getitems__(idx)`` -> (x (B, D), y (B,)).
 
     Parameters
     ----------
-    images: (N, L, 32, 32) cached persistence images (memory-mapped :class:`ChunkedArray`).
+    images: (N, K, 32, 32) cached persistence images (memory-mapped :class:`ChunkedArray`, K = max_layers).
     rows: (n,) cache rows of this dataset's samples; labels: (n,) int64 class ids.
-    layers: l; kind: ``tops`` | ``tops2``; embeddings: (N, L, n_c, n_s) for ``tops2``.
+    layers: L (1-based); features: ``tops`` | ``tops2``; embeddings: (N, K, n_c, n_s) for ``tops2``.
     """
 
-    def __init__(self, images: ChunkedArray, rows: np.ndarray, labels: np.ndarray, layers: int, kind: str = "tops",
-                 embeddings: ChunkedArray | None = None):
-        if kind == "tops2" and embeddings is None:
-            raise ConfigError("descriptor='tops2' needs a cache prepared with a colour network")
+    def __init__(self, images: ChunkedArray, rows: np.ndarray, labels: np.ndarray, layers: int,
+                 features: str = "tops", embeddings: ChunkedArray | None = None):
+        if features == "tops2" and embeddings is None:
+            raise ConfigError("features='tops2' needs a cache prepared with a colour network")
         self.images, self.embeddings = images, embeddings
         self.rows = np.asarray(rows, dtype=np.int64)
         self.labels = np.asarray(labels, dtype=np.int64)
-        self.layers, self.kind = int(layers), kind
+        self.layers, self.features_kind = int(layers), features
 
     def __len__(self) -> int:
         return int(self.rows.shape[0])
@@ -165,13 +172,13 @@ class DescriptorDataset(Dataset):
     @property
     def dim(self) -> int:
         n_c, n_s = (self.embeddings.shape[2], self.embeddings.shape[3]) if self.embeddings is not None else (0, 0)
-        return feature_dim(self.kind, self.layers, n_c, n_s, self.images.shape[2] * self.images.shape[3])
+        return feature_dim(self.features_kind, self.layers, n_c, n_s, self.images.shape[2] * self.images.shape[3])
 
     def features(self, positions: np.ndarray) -> np.ndarray:
-        """X_l rows for dataset positions (B,) -> (B, D) float32."""
+        """X_L rows for dataset positions (B,) -> (B, D) float32."""
         rows = self.rows[np.asarray(positions, dtype=np.int64)]
-        emb = self.embeddings.take(rows) if (self.kind == "tops2") else None
-        return layer_features(self.images.take(rows), self.layers, emb, self.kind)
+        emb = self.embeddings.take(rows) if (self.features_kind == "tops2") else None
+        return layer_features(self.images.take(rows), self.layers, emb, self.features_kind)
 
     def __getitems__(self, positions: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
         pos = np.asarray(positions, dtype=np.int64)
@@ -195,9 +202,9 @@ class SyntheticLibraryDataModule(L.LightningDataModule):
     root: the synthetic view library (docs/FORMATS.md).
     cache_dir: the descriptor cache folder (the colour network goes to ``<cache_dir>/colornet``).
     view_set: ``front`` | ``side`` | ``top`` (spec §5.1) or ``all``.
-    layers: l, the number of layers of X_l (THOR 1..7).
-    descriptor: ``tops`` (M1, 1024·l inputs) or ``tops2`` (M2, l·(1024 + n_c·n_s) inputs, interleaved).
-    describe: the ``descriptor`` config (DescribeParams fields); enters the cache key.
+    layers: L, the number of layers of X_L (1-based; THOR 1..7).
+    features: ``tops`` (M1, 1024·L inputs) or ``tops2`` (M2, L·(1024 + n_c·n_s) inputs, interleaved).
+    descriptor: the ``descriptor`` config (DescribeParams fields); enters the cache key.
     colornet: the ``colornet`` config (ColorNetworkParams fields), or None. Required for ``tops2``. With a
         colour network, M1 and M2 share one cache entry (TOPS images are part of it).
     split: SplitParams fields (mode ``random`` | ``view_grouped``, val_fraction, seed, group sizes).
@@ -212,15 +219,15 @@ class SyntheticLibraryDataModule(L.LightningDataModule):
     """
 
     def __init__(self, root: str, cache_dir: str, view_set: str = "front", layers: int = 7,
-                 descriptor: str = "tops", describe: Mapping[str, Any] | None = None,
+                 features: str = "tops", descriptor: Mapping[str, Any] | None = None,
                  colornet: Mapping[str, Any] | None = None, split: Mapping[str, Any] | None = None,
                  sample_order: str = "reference", objects: Sequence[str] | None = None, batch_size: int = 32,
                  num_workers: int = 0, shuffle_seed: int = 0, prepare_workers: int = 1, progress: bool = False,
                  strict: bool = False):
         super().__init__()
         self.save_hyperparameters()
-        if descriptor not in DESCRIPTOR_KINDS:
-            raise ConfigError(f"descriptor={descriptor!r}: choose one of {list(DESCRIPTOR_KINDS)}")
+        if features not in FEATURES:
+            raise ConfigError(f"features={features!r}: choose one of {list(FEATURES)}")
         if isinstance(layers, bool) or not isinstance(layers, int) or layers < 1:
             raise ConfigError(f"layers={layers!r}: must be a positive integer (THOR 1..7)")
         if sample_order not in SAMPLE_ORDERS:
@@ -230,11 +237,11 @@ class SyntheticLibraryDataModule(L.LightningDataModule):
         if view_set not in VIEW_SET_NAMES:
             raise ConfigError(f"view_set={view_set!r}: choose one of {list(VIEW_SET_NAMES)}")
         self.root, self.cache_dir = str(root), str(cache_dir)
-        self.view_set, self.layers, self.descriptor = view_set, int(layers), descriptor
-        self.describe = describe_params(describe)
+        self.view_set, self.layers, self.features = view_set, int(layers), features
+        self.descriptor = describe_params(descriptor)
         self.colornet = colornet_params(colornet)
-        if descriptor == "tops2" and self.colornet is None:
-            raise ConfigError("descriptor='tops2' needs a colour network: pass colornet={} (defaults) or its config")
+        if features == "tops2" and self.colornet is None:
+            raise ConfigError("features='tops2' needs a colour network: pass colornet={} (defaults) or its config")
         self.split = build_params(SplitParams, split, "split")
         self.sample_order = sample_order
         self.objects = None if objects is None else [str(o) for o in objects]
@@ -246,7 +253,7 @@ class SyntheticLibraryDataModule(L.LightningDataModule):
 
     def stage(self) -> SyntheticDescriptorStage:
         """The cache stage (all views of the library: the three training sets share one entry)."""
-        return SyntheticDescriptorStage(self.root, self.describe, self.colornet, colornet_dir(self.cache_dir),
+        return SyntheticDescriptorStage(self.root, self.descriptor, self.colornet, colornet_dir(self.cache_dir),
                                         objects=self.objects, view_set="all", strict=self.strict)
 
     def prepare_data(self) -> None:
@@ -271,10 +278,10 @@ class SyntheticLibraryDataModule(L.LightningDataModule):
         self.n_classes = len(self.class_names)
         images = self.entry.array("images")
         emb = self.entry.array("embeddings") if "embeddings" in self.entry.array_names else None
-        if self.descriptor == "tops2" and emb is None:
+        if self.features == "tops2" and emb is None:
             raise ConfigError(f"{self.entry.path} holds no colour embeddings; prepare it with a colour network")
         mk = lambda p: DescriptorDataset(images, self.rows.rows[p], self.rows.labels[p], self.layers,
-                                         self.descriptor, emb if self.descriptor == "tops2" else None)
+                                         self.features, emb if self.features == "tops2" else None)
         self.train_set, self.val_set = mk(pos_tr), mk(pos_va)
         self.input_dim = self.train_set.dim
 
@@ -287,7 +294,7 @@ class SyntheticLibraryDataModule(L.LightningDataModule):
 
     def summary(self) -> dict[str, Any]:
         """Counts of the assembled library: samples, missing (skipped) samples, per-class train/val counts."""
-        return {"view_set": self.view_set, "layers": self.layers, "descriptor": self.descriptor,
+        return {"view_set": self.view_set, "layers": self.layers, "features": self.features,
                 "input_dim": self.input_dim, "samples": len(self.rows), "expected": self.rows.n_expected,
                 "missing": len(self.rows.missing), "train": label_counts(self.train_set.labels, self.n_classes),
                 "val": label_counts(self.val_set.labels, self.n_classes), "cache": str(self.entry.path),
@@ -305,7 +312,8 @@ class EvalRecord:
 
     tags: the frame's conditions (``dataset``; UW-IS ``video, environment, light, occlusion,
     occlusion_level, category``; OCID ``subset, location, camera, ...``). view: the geometry stage's
-    ``ViewFacts`` as a plain mapping (return code, model sets, face areas, layer), or None.
+    :class:`~thor2exp.geometry.ViewFacts` (return code, model sets, face areas, the layers L to use), or None.
+    n_layers: the object's true slice count.
     """
 
     index: int
@@ -316,7 +324,7 @@ class EvalRecord:
     n_layers: int
     need_to_flip: bool
     tags: Mapping[str, Any]
-    view: Mapping[str, Any] | None
+    view: ViewFacts | None
 
 
 @dataclass(frozen=True)
@@ -336,8 +344,8 @@ class ExcludedObject:
 
 
 class EvalDataset(Dataset):
-    """Evaluation batches: dict ``index`` (B,) int64, ``y`` (B,) int64, ``tops`` (B, 1024·l) float32 and, with
-    a colour network, ``tops2`` (B, l·(1024 + n_c·n_s)) float32."""
+    """Evaluation batches: dict ``index`` (B,) int64, ``y`` (B,) int64, ``tops`` (B, 1024·L) float32 and, with
+    a colour network, ``tops2`` (B, L·(1024 + n_c·n_s)) float32."""
 
     def __init__(self, images: ChunkedArray, embeddings: ChunkedArray | None, labels: np.ndarray, layers: int = 7):
         self.images, self.embeddings = images, embeddings
@@ -367,8 +375,8 @@ class EvalDataModule(L.LightningDataModule):
     ----------
     dataset: the dataset config (as ``conf/dataset/<name>.yaml``; read by ``thor2exp.data.open_reader``).
     cache_dir: the descriptor cache folder.
-    describe, colornet: as :class:`SyntheticLibraryDataModule` (colornet None -> TOPS only).
-    layers: length of the evaluated descriptors (THOR: always 7; models with l layers use the first l).
+    descriptor, colornet: as :class:`SyntheticLibraryDataModule` (colornet None -> TOPS only).
+    layers: L of the evaluated descriptors (THOR: always 7; models with L' layers use the first L').
     batch_size, num_workers, prepare_workers, progress, strict: as :class:`SyntheticLibraryDataModule`.
     frames_per_unit: frames per cache work unit (a longer video / sequence is split); None = one per video.
 
@@ -377,7 +385,7 @@ class EvalDataModule(L.LightningDataModule):
     (:class:`EvalDataset`), :meth:`features`.
     """
 
-    def __init__(self, dataset: Mapping[str, Any], cache_dir: str, describe: Mapping[str, Any] | None = None,
+    def __init__(self, dataset: Mapping[str, Any], cache_dir: str, descriptor: Mapping[str, Any] | None = None,
                  colornet: Mapping[str, Any] | None = None, layers: int = 7, batch_size: int = 256,
                  num_workers: int = 0, prepare_workers: int = 1, progress: bool = False, strict: bool = False,
                  frames_per_unit: int | None = 64):
@@ -387,7 +395,7 @@ class EvalDataModule(L.LightningDataModule):
 
         self.dataset_cfg = dict(to_plain(dataset))
         self.cache_dir = str(cache_dir)
-        self.describe = describe_params(describe)
+        self.descriptor = describe_params(descriptor)
         self.colornet = colornet_params(colornet)
         if isinstance(layers, bool) or not isinstance(layers, int) or layers < 1:
             raise ConfigError(f"layers={layers!r}: must be a positive integer (THOR 7)")
@@ -398,7 +406,7 @@ class EvalDataModule(L.LightningDataModule):
         self.dataset: EvalDataset | None = None
 
     def stage(self) -> FrameDescriptorStage:
-        return FrameDescriptorStage(self.dataset_cfg, self.describe, self.colornet, colornet_dir(self.cache_dir),
+        return FrameDescriptorStage(self.dataset_cfg, self.descriptor, self.colornet, colornet_dir(self.cache_dir),
                                     strict=self.strict, frames_per_unit=self.frames_per_unit)
 
     def prepare_data(self) -> None:
@@ -426,7 +434,7 @@ class EvalDataModule(L.LightningDataModule):
                 records.append(EvalRecord(index=row, frame_id=obj["frame_id"], instance_id=int(inst[row]),
                                           class_name=obj["class_name"], class_id=int(labels[row]),
                                           n_layers=int(n_layers[row]), need_to_flip=bool(flip[row]), tags=tags,
-                                          view=obj["view"]))
+                                          view=None if obj["view"] is None else ViewFacts.from_dict(obj["view"])))
                 row += 1
             for ex in extra["excluded"]:
                 excluded.append(ExcludedObject(frame_id=ex["frame_id"], instance_id=ex["instance_id"],
@@ -441,12 +449,14 @@ class EvalDataModule(L.LightningDataModule):
         emb = self.entry.array("embeddings") if "embeddings" in self.entry.array_names else None
         self.dataset = EvalDataset(self.entry.array("images"), emb, labels, self.layers)
 
-    def features(self, kind: str = "tops", layers: int | None = None, rows: np.ndarray | None = None) -> np.ndarray:
-        """(n, D) float32 descriptors of ``rows`` (default all objects): X_l of spec §4.5 / A13 with l = ``layers``
-        (default the module's)."""
+    def features(self, features: str = "tops", layers: int | None = None, rows: np.ndarray | None = None
+                 ) -> np.ndarray:
+        """(n, D) float32 descriptors of ``rows`` (default all objects): X_L of spec §4.5 / A13 with
+        ``features`` = ``tops`` | ``tops2`` and L = ``layers`` (default the module's)."""
         rows = np.arange(len(self.records)) if rows is None else np.asarray(rows, dtype=np.int64)
-        emb = self.dataset.embeddings.take(rows) if kind == "tops2" and self.dataset.embeddings is not None else None
-        return layer_features(self.dataset.images.take(rows), layers or self.layers, emb, kind)
+        emb = self.dataset.embeddings.take(rows) if features == "tops2" and self.dataset.embeddings is not None \
+            else None
+        return layer_features(self.dataset.images.take(rows), layers or self.layers, emb, features)
 
     def test_dataloader(self) -> DataLoader:
         """Batches: dict with ``index``, ``y``, ``tops`` and (with a colour network) ``tops2``; dataset order."""

@@ -6,7 +6,8 @@ Everything here is a pure function of arrays loaded from the descriptor cache:
 * :func:`library_rows`: the cache rows of one view set, in the reference sample order
   (class order × b × a × flip, with the view-set iteration order of :mod:`thor2exp.data.viewsets`), and the
   samples that have no row (views whose descriptor was skipped) with their count;
-* :func:`layer_features`: X_l = the first ``l`` layers (spec §4.5 / A13 / A14), batched, ``nan_to_num``;
+* :func:`~thor2exp.descriptors.layer_features` (re-exported here): X_L = the first L layers (spec §4.5 / A13 /
+  A14), batched, ``nan_to_num``: the one X_L assembly, in ``thor2exp.descriptors.features``;
 * :func:`split_library`: the reference random stratified 80/20 split (``train_test_split(test_size=0.2,
   stratify=labels, random_state=seed)`` over the sample order) or a view-grouped stratified split that keeps
   neighbouring views and all flips of a view on one side (spec §4.1 step 8, §5.2, §9.2: aug 2 ≈ aug 0,
@@ -23,11 +24,13 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from ..descriptors.features import FEATURES, feature_dim, layer_features  # the one X_L assembly (re-exported)
 from ..errors import ConfigError
 
 __all__ = [
     "SPLIT_MODES",
     "DESCRIPTOR_KINDS",
+    "FEATURES",
     "SplitParams",
     "LibraryRows",
     "library_rows",
@@ -40,8 +43,8 @@ __all__ = [
 ]
 
 SPLIT_MODES = ("random", "view_grouped")
-#: ``tops`` = M1 inputs (1024·l values), ``tops2`` = M2 inputs (l·(1024 + n_c·n_s) values, interleaved).
-DESCRIPTOR_KINDS = ("tops", "tops2")
+#: Deprecated name of :data:`thor2exp.descriptors.FEATURES` (``tops`` = M1, ``tops2`` = M2).
+DESCRIPTOR_KINDS = FEATURES
 
 
 @dataclass(frozen=True)
@@ -133,54 +136,6 @@ def library_rows(samples: Sequence[tuple[int, int, int, int]], class_id: np.ndar
     rows = order[pos_c[found]].astype(np.int64)
     missing = tuple(tuple(int(v) for v in r) for r in s[~found])
     return LibraryRows(rows=rows, labels=s[found, 0].astype(np.int64), n_expected=int(len(s)), missing=missing)
-
-
-def feature_dim(kind: str, layers: int, n_c: int = 0, n_s: int = 0, image_size: int = 1024) -> int:
-    """Length of X_l: TOPS 1024·l; TOPS2 l·(1024 + n_c·n_s) (A13)."""
-    if kind not in DESCRIPTOR_KINDS:
-        raise ConfigError(f"descriptor={kind!r}: choose one of {list(DESCRIPTOR_KINDS)}")
-    return layers * image_size if kind == "tops" else layers * (image_size + n_c * n_s)
-
-
-def layer_features(images: np.ndarray, layers: int, embeddings: np.ndarray | None = None,
-                   kind: str = "tops") -> np.ndarray:
-    """X_l of a batch: the first ``layers`` layers, flattened (spec §4.5, A13, A14), float32, ``nan_to_num``.
-
-    Parameters
-    ----------
-    images: (n, L, 32, 32) persistence images padded with ONES beyond each object's layer count (as the
-        cache stores them).
-    layers: l ≥ 1. Layers beyond the stored L are padded (PI ones, E zeros), layers beyond l are dropped.
-    embeddings: (n, L, n_c, n_s) colour embeddings padded with ZEROS (required for ``kind="tops2"``).
-    kind: ``"tops"`` -> (n, 1024·l) = concat vec(PI_0..l-1); ``"tops2"`` -> (n, l·(1024 + n_c·n_s)) =
-        [vec(PI_0), vec(E_0), vec(PI_1), vec(E_1), ...] (E region-major, row-major over (n_c, n_s)).
-
-    Identical to ``thor2exp.descriptors.tops_vector`` / ``tops2_vector`` row by row (tested), in float32.
-    """
-    if kind not in DESCRIPTOR_KINDS:
-        raise ConfigError(f"descriptor={kind!r}: choose one of {list(DESCRIPTOR_KINDS)}")
-    if isinstance(layers, bool) or not isinstance(layers, (int, np.integer)) or layers < 1:
-        raise ConfigError(f"layers={layers!r}: must be a positive integer (THOR 1..7)")
-    images = np.asarray(images)
-    if images.ndim != 4:
-        raise ConfigError(f"images must be (n, L, nb, np), got shape {images.shape}")
-    n, big_l = images.shape[:2]
-    k = min(int(layers), big_l)
-    pi = np.ones((n, int(layers), images.shape[2] * images.shape[3]), dtype=np.float32)
-    pi[:, :k] = images[:, :k].reshape(n, k, -1)
-    if kind == "tops":
-        out = pi.reshape(n, -1)
-    else:
-        if embeddings is None:
-            raise ConfigError("descriptor='tops2' needs colour embeddings: prepare the cache with a colour network")
-        embeddings = np.asarray(embeddings)
-        if embeddings.ndim != 4 or embeddings.shape[0] != n:
-            raise ConfigError(f"embeddings must be (n, L, n_c, n_s) with n={n}, got {embeddings.shape}")
-        ke = min(int(layers), embeddings.shape[1])
-        e = np.zeros((n, int(layers), embeddings.shape[2] * embeddings.shape[3]), dtype=np.float32)
-        e[:, :ke] = embeddings[:, :ke].reshape(n, ke, -1)
-        out = np.concatenate([pi, e], axis=2).reshape(n, -1)
-    return np.nan_to_num(out, copy=False)
 
 
 def stratified_split(labels: np.ndarray, val_fraction: float = 0.2, seed: int = 2022) -> tuple[np.ndarray, np.ndarray]:

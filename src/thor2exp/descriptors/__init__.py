@@ -13,6 +13,7 @@ Pipeline (each step is also callable on its own)::
 
     emb      = tops2_embeddings(points, colors, palette, DescriptorParams())  # (L, n_c, 31)
     vec2     = tops2_vector(images, emb, 7)                             # A13/A14 interleaved
+    X        = layer_features(batch_images, 3, batch_emb, "tops2")      # X_L of n objects: (n, 3 * (1024 + n_c * 31))
 
     # one slicing pass for both (the fast path used by thor2exp.describe):
     d = compute_descriptors(points, colors, palette, DescriptorParams(), test_time=True)
@@ -39,8 +40,12 @@ from .tops import TopsResult, tops_images, tops_vector
 from .tops2 import (Palette, color_embeddings, color_matrices, embeddings_from_matrices, tops2_embeddings,
                     tops2_vector)
 from .fused import Descriptors, compute_descriptors
+from .features import FEATURES, feature_dim, layer_features
 
 __all__ = [
+    "FEATURES",
+    "feature_dim",
+    "layer_features",
     "DescriptorParams",
     "Descriptors",
     "DiagramParams",

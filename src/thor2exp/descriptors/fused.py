@@ -33,15 +33,15 @@ class Descriptors:
     embeddings: np.ndarray | None
     n_layers: int
 
-    def tops(self, n_layers: int = 7) -> np.ndarray:
-        """TOPS_L vector (1024·L,), ones padding (spec §4.5)."""
-        return tops_vector(self.images, n_layers)
+    def tops(self, layers: int = 7) -> np.ndarray:
+        """TOPS_L vector (1024·L,), ones padding (spec §4.5); L = ``layers`` (1-based)."""
+        return tops_vector(self.images, layers)
 
-    def tops2(self, n_layers: int = 7) -> np.ndarray:
+    def tops2(self, layers: int = 7) -> np.ndarray:
         """TOPS2_L vector (L·(1024 + n_c·n_s_max),), interleaved, PI ones / E zeros padding (A13, A14)."""
         if self.embeddings is None:
             raise ValueError("no colour embeddings: call compute_descriptors with a palette to get TOPS2.")
-        return tops2_vector(self.images, self.embeddings, n_layers)
+        return tops2_vector(self.images, self.embeddings, layers)
 
 
 def compute_descriptors(points: np.ndarray, colors: np.ndarray | None, palette: Palette | None,

@@ -48,29 +48,25 @@ def tops_images(points: np.ndarray, params: DescriptorParams, test_time: bool) -
     return TopsResult(images=d.images, n_layers=d.n_layers)
 
 
-def tops_vector(images: np.ndarray, n_layers: int) -> np.ndarray:
-    """TOPS_L = concat(vec(PI_0), …, vec(PI_{L−1})) (spec §4.5).
+def tops_vector(images: np.ndarray, layers: int) -> np.ndarray:
+    """TOPS_L = concat(vec(PI_0), …, vec(PI_{L−1})) (spec §4.5) of one object, by
+    :func:`thor2exp.descriptors.features.layer_features` (the one X_L assembly).
 
     Parameters
     ----------
     images:
         (n, nb, np) persistence images.
-    n_layers:
-        L (THOR test: 7 → 7168 values).
+    layers:
+        L, 1-based (THOR test: 7 → 7168 values).
 
     Returns
     -------
     (L · nb · np,) float64: missing layers (n < L) are vectors of ONES, layers beyond L are dropped, and
     ``nan_to_num`` is applied, as in THOR's ``getFeatureNewPad`` / ``getLthPIs``.
     """
+    from .features import layer_features
+
     images = np.asarray(images, dtype=np.float64)
     if images.ndim != 3:
         raise ValueError(f"images must have shape (n, nb, np), got {images.shape}.")
-    if isinstance(n_layers, bool) or not isinstance(n_layers, (int, np.integer)) or n_layers < 1:
-        raise ValueError(f"n_layers must be a positive integer, got {n_layers!r}.")
-    n_layers = int(n_layers)
-    size = images.shape[1] * images.shape[2]
-    out = np.ones((n_layers, size))
-    k = min(n_layers, images.shape[0])
-    out[:k] = images[:k].reshape(k, size)
-    return np.nan_to_num(out.reshape(-1), copy=False)
+    return layer_features(images, layers, None, "tops", dtype=np.float64)

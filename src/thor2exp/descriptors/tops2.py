@@ -237,8 +237,9 @@ def strips_for(x: np.ndarray, col: np.ndarray, params: DescriptorParams) -> np.n
     return strip_index(x, strip_grid(params.diagrams, params.tops2))
 
 
-def tops2_vector(images: np.ndarray, embeddings: np.ndarray, n_layers: int) -> np.ndarray:
-    """TOPS2_L = [vec(PI_0), vec(E_0), vec(PI_1), vec(E_1), …] (A13) with padding (A14).
+def tops2_vector(images: np.ndarray, embeddings: np.ndarray, layers: int) -> np.ndarray:
+    """TOPS2_L = [vec(PI_0), vec(E_0), vec(PI_1), vec(E_1), …] (A13) with padding (A14) of one object, by
+    :func:`thor2exp.descriptors.features.layer_features` (the one X_L assembly).
 
     Parameters
     ----------
@@ -246,8 +247,8 @@ def tops2_vector(images: np.ndarray, embeddings: np.ndarray, n_layers: int) -> n
         (n_img, nb, np) persistence images (TOPS).
     embeddings:
         (n_emb, n_c, n_s) colour embeddings.
-    n_layers:
-        L, the number of layer blocks wanted (THOR test: 7).
+    layers:
+        L, 1-based: the number of layer blocks wanted (THOR test: 7).
 
     Returns
     -------
@@ -255,20 +256,11 @@ def tops2_vector(images: np.ndarray, embeddings: np.ndarray, n_layers: int) -> n
     (row-major over (n_c, n_s), region-major); a missing PI is all ONES (THOR's flag), a missing E all ZEROS
     (an absent slice has an all-zero C). Layers beyond L are dropped; ``nan_to_num`` is applied.
     """
+    from .features import layer_features
+
     images = np.asarray(images, dtype=np.float64)
     embeddings = np.asarray(embeddings, dtype=np.float64)
     if images.ndim != 3 or embeddings.ndim != 3:
         raise ValueError(f"images must be (n, nb, np) and embeddings (n, n_c, n_s); got {images.shape}, "
                          f"{embeddings.shape}.")
-    if isinstance(n_layers, bool) or not isinstance(n_layers, (int, np.integer)) or n_layers < 1:
-        raise ValueError(f"n_layers must be a positive integer, got {n_layers!r}.")
-    n_layers = int(n_layers)
-    pi_len = images.shape[1] * images.shape[2]
-    e_len = embeddings.shape[1] * embeddings.shape[2]
-    out = np.zeros((n_layers, pi_len + e_len))
-    out[:, :pi_len] = 1.0
-    k = min(n_layers, images.shape[0])
-    out[:k, :pi_len] = images[:k].reshape(k, pi_len)
-    k = min(n_layers, embeddings.shape[0])
-    out[:k, pi_len:] = embeddings[:k].reshape(k, e_len)
-    return np.nan_to_num(out.reshape(-1), copy=False)
+    return layer_features(images, layers, embeddings, "tops2", dtype=np.float64)
