@@ -51,3 +51,12 @@ def main(cfg: DictConfig) -> None:
     from thor2exp.app import run_main
 
     run_main(cfg, _run_dir())
+
+
+def cache() -> None:
+    """List the descriptor cache's entries or garbage-collect the unreferenced ones (thor2-cache list | gc).
+
+    Plain argparse, not Hydra: it reads no config group (``thor2exp.cache.app``)."""
+    from thor2exp.cache.app import main as cache_main
+
+    raise SystemExit(cache_main())

@@ -1,4 +1,4 @@
-"""The two descriptor stages of the cache (:mod:`thor2exp.data.cache`): synthetic training views and
+"""The two descriptor stages of the cache engine (:mod:`thor2exp.cache`, their clients): synthetic training views and
 evaluation frames.
 
 * :class:`SyntheticDescriptorStage` (``synthetic_views``): every view of the synthetic view library
