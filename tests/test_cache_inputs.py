@@ -169,6 +169,21 @@ def test_every_spelling_of_a_dataset_setting_gives_one_key(tmp_path):
     assert cache.resolve_entry(other, tmp_path / "c").key != cache.resolve_entry(a, tmp_path / "c").key
 
 
+def test_ocid_defaults_spelt_out_or_omitted_share_a_key(tmp_path):
+    from fabricate import make_ocid_tree
+
+    fab = make_ocid_tree(tmp_path / "ocid")
+    cm = {"YCB10/table/top/cuboid/seq01": {3: "025_mug", 4: "bowl"},
+          "YCB10/floor/bottom/curved/seq02": {2: "tomato_soup_can", 3: "024_bowl"}}
+    base = {"root": str(tmp_path / "ocid"), "class_map": cm, "intrinsics": fab["intrinsics"].to_dict()}
+    a = FrameDescriptorStage({"_target_": "ocid", **base}, _describe())
+    b = FrameDescriptorStage({"_target_": "thor2exp.data.ocid.OCIDReader", **base, "depth_units_per_m": 1000,
+                              "ignored": [], "subsets": ["YCB10"], "aliases": None, "strict": False}, _describe())
+    assert cache.resolve_entry(a, tmp_path / "c").key == cache.resolve_entry(b, tmp_path / "c").key
+    c = FrameDescriptorStage({"_target_": "ocid", **base, "depth_units_per_m": 1001}, _describe())
+    assert cache.resolve_entry(c, tmp_path / "c").key != cache.resolve_entry(a, tmp_path / "c").key
+
+
 def test_the_datamodule_finds_the_entry_the_prepare_app_wrote(tmp_path):
     from thor2exp.data.datamodules import EvalDataModule
 
