@@ -243,3 +243,20 @@ def test_prepare_summary_names_every_skipped_file(tmp_path):
     for reason, ex in s["skipped_examples"].items():
         assert 1 <= len(ex) <= 3 and all(x["reason"] == reason for x in ex)
     assert "176/images/000001_depth.png" in r.stdout and "unknown_class" in r.stdout
+
+
+def test_a_shard_leaves_another_shards_changed_unit_to_that_shard(tmp_path):
+    root = tmp_path / "in"
+    root.mkdir()
+    (root / "shared.txt").write_text("1")
+    for i in range(4):
+        (root / f"u{i}.txt").write_text(str(i))
+    st = FileStage(str(root))
+    assert prepare(st, tmp_path / "c", progress=False).complete
+    (root / "u1.txt").write_text("5")  # u1 belongs to shard 1/2
+    st.calls.clear()
+    r0 = prepare(st, tmp_path / "c", shard="0/2", progress=False)
+    assert st.calls == [] and not r0.complete and r0.units_missing == 1 and "u1" in r0.stale
+    assert (r0.path / "units" / "u1").is_dir()  # not deleted by shard 0
+    r1 = prepare(st, tmp_path / "c", shard="1/2", progress=False)
+    assert st.calls == ["u1"] and r1.complete and r1.units_stale == 1

@@ -231,13 +231,17 @@ def prepare(stage: CacheStage, cache_root: str | Path, *, workers: int = 1, shar
     records: dict[str, dict[str, Any]] = {}
     corrupt: list[tuple[str, str]] = []
     stale: dict[str, str] = {}
+    mine = [u for i, u in enumerate(eid.units) if shard_t is None or i % shard_t[1] == shard_t[0]]
+    my_units = set(mine) if compute else set()
     for unit in eid.units:
         rec, why = verify_unit(units_dir / unit, verify, stamps.get(unit))
         if rec is not None and is_stale(rec, eid.inputs[unit]):
             # an input file of this unit changed: only this unit is recomputed (its old copy goes first, so an
-            # interruption leaves it missing, never stale-but-trusted)
+            # interruption leaves it missing, never stale-but-trusted); another shard's stale unit is left to
+            # that shard, and not trusted here
             stale[unit] = changed_inputs(rec.get("inputs"), eid.inputs[unit])
-            shutil.rmtree(units_dir / unit, ignore_errors=True)
+            if unit in my_units:
+                shutil.rmtree(units_dir / unit, ignore_errors=True)
         elif rec is not None:
             records[unit] = rec
         elif why != "missing":
@@ -258,7 +262,6 @@ def prepare(stage: CacheStage, cache_root: str | Path, *, workers: int = 1, shar
                       f"missing; recomputing them", CacheWarning, stacklevel=2)
 
     reused = len(records)
-    mine = [u for i, u in enumerate(eid.units) if shard_t is None or i % shard_t[1] == shard_t[0]]
     todo = [u for u in mine if u not in records] if compute else []
     computed = _run_units(stage, todo, units_dir, int(workers), start_method, progress, dict(eid.inputs)) \
         if todo else []
