@@ -81,6 +81,7 @@ def test_gc_is_a_dry_run_by_default_and_deletes_only_unreferenced_entries(two_en
     assert not rep["dry_run"] and [e["key"] for e in rep["deleted"]] == [two_entries["gone"]]
     assert rep["bytes_freed"] > 10_000 and [e["key"] for e in rep["kept"]] == [two_entries["kept"]]
     assert not (cache / two_entries["gone"]).exists() and (cache / two_entries["kept"] / "COMPLETE").is_file()
+    assert not list(cache.glob(".gc-*"))  # deleted through an atomic rename, nothing left behind
 
 
 def test_bad_arguments_exit_2_with_one_line(tmp_path):

@@ -77,6 +77,15 @@ def _fail(msg: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("thor2-cache: interrupted; entries deleted so far are gone, every other entry is untouched "
+              "(rerun to continue)", file=sys.stderr)
+        return 130
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(_translate(sys.argv[1:] if argv is None else argv))
     cache_dir = Path(args.cache_dir) if args.cache_dir else _outputs() / "cache"
     runs = [Path(r) for r in (args.runs or [_outputs()])]

@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
@@ -190,9 +191,20 @@ def gc(cache_root: str | Path, runs: Iterable[str | Path], *, dry_run: bool = Tr
             rep.reasons[str(e.path)] = why
             continue
         if not dry_run:
-            shutil.rmtree(e.path)
+            _delete(e.path)
         rep.deleted.append(e)
+    if not dry_run:
+        root = Path(cache_root)
+        for leftover in (root.glob("*/.gc-*") if root.is_dir() else ()):  # an earlier gc that was interrupted
+            shutil.rmtree(leftover, ignore_errors=True)
     return rep
+
+
+def _delete(path: Path) -> None:
+    """Rename the entry out of sight first (atomic: no reader ever sees half an entry), then remove it."""
+    trash = path.parent / f".gc-{path.name}-{uuid.uuid4().hex[:8]}"
+    os.replace(path, trash)
+    shutil.rmtree(trash)
 
 
 def format_bytes(n: int) -> str:
