@@ -21,6 +21,7 @@ and the describe functions are opened lazily in the process that computes.
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -354,8 +355,12 @@ class FrameDescriptorStage(_LazyStage):
         from .frames import FrameDecodeError, record_skips
 
         def frame_file(fid: str) -> str | None:
-            files = reader.frame_files(fid)
-            return str(files[0]) if files else None
+            """The frame's files as one glob (``.../41/images/000000_*``), or its first file."""
+            files = [str(f) for f in reader.frame_files(fid)]
+            if not files:
+                return None
+            prefix = os.path.commonprefix(files)
+            return prefix + "*" if len(files) > 1 and prefix and not prefix.endswith(os.sep) else files[0]
 
         def exclude(fid, tags, inst, cname, skip: ObjectSkip):
             skips.add(skip, dataset=tags.get("dataset", "?"), **{k: tags[k] for k in _COND_KEYS if k in tags})
@@ -516,7 +521,9 @@ def describe_excluded(x: Mapping[str, Any]) -> str:
     else:
         what = f"frame {x.get('frame_id')}" + (f" instance {x['instance_id']}" if x.get("instance_id") is not None
                                                else "") + (f" ({x['class_name']})" if x.get("class_name") else "")
-    return f"{x.get('file') or '?'}: {what}: {x.get('message', '')}"
+    msg = str(x.get("message", ""))
+    f = x.get("file")
+    return f"{what}: {msg}" if f and f in msg else f"{f or '?'}: {what}: {msg}"
 
 
 def strict_violations(stage: Any, entry_path: str | Path) -> list[dict[str, Any]]:
