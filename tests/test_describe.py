@@ -73,7 +73,7 @@ def test_describe_frame_objects(small_frame, small_result):
         v = d.view
         assert v is not None and v.need_to_flip == d.need_to_flip and v.n_layers == d.n_layers
         assert v.return_code in (0, 11, 12, 21, 22, 31, 32, 4)
-        assert v.layer == (min(d.n_layers - 1, 6) if d.need_to_flip else 6)
+        assert v.layers == (min(d.n_layers, 7) if d.need_to_flip else 7)  # THOR: l + 1
         assert v.face_counts is None or sum(v.face_counts) > 0
     assert any(d.need_to_flip for d in res.objects)  # the demo frame has objects occluded at their low-x end
 

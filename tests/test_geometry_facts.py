@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from thor2exp.errors import ConfigError
+from thor2exp.errors import ConfigError, DegenerateFlow
 from thor2exp.geometry import (
     FactsParams,
     ViewFacts,
@@ -138,34 +138,124 @@ def test_view_facts_camera_below_code4_front_side():
     np.testing.assert_allclose(f.extent, ext, atol=1e-12)
     np.testing.assert_allclose(f.face_areas, (0.18, 0.03, 0.06), atol=1e-12)
     assert f.return_code == 4 and f.model_sets == ("front", "side") and f.flows is None
-    assert f.layer == 6 and sum(f.face_counts) == len(flat) - 2
+    assert f.layers == 7 and sum(f.face_counts) == len(flat) - 2
 
 
 def test_view_facts_flow_rule_and_compat_modes():
     ext = (0.6, 0.3, 0.1)
+    rng = np.random.default_rng(7)
     flat = _flat_box(ext, cam2=(0.3, -5.0, 0.05), cam1=(0.3, -5.1, 0.05), step=0.03)  # sees -y: a1 = middle area
+    flat[:-2] += rng.normal(0.0, 2e-4, flat[:-2].shape)  # a scanned box: no two points share a coordinate
+    flat[:-2] -= flat[:-2].min(axis=0)
     f = view_facts(flat, n_layers=4, need_to_flip=True)
     assert f.selected_face == 4
-    np.testing.assert_allclose(f.face_areas, (0.06, 0.03, 0.18), atol=1e-12)
+    np.testing.assert_allclose(f.face_areas, (0.06, 0.03, 0.18), atol=2e-3)
     assert f.return_code == 4 and f.flows is not None and len(f.flows) == 3
+    assert all(math.isfinite(x) for x in f.flows)
     assert f.model_sets == choose_model(4, f.face_areas, f.flows)
-    assert f.layer == 3 and f.need_to_flip
+    assert f.layers == 4 and f.need_to_flip  # flipped: THOR's l = n_layers - 1 = 3, i.e. the 4-layer models
     g = view_facts(flat, 4, True, FactsParams(flow_compat=False))
     assert all(math.isfinite(x) for x in g.flows)
     assert g.model_sets == choose_model(4, g.face_areas, g.flows)
     assert ViewFacts.from_dict(g.to_dict()) == g
+    assert g.to_dict()["layers"] == 4 and "layer" not in g.to_dict()
 
 
-def test_face_flow_values():
-    assert face_flow(np.zeros((0, 3)), 0) == 9999.0
-    rng = np.random.default_rng(3)
-    u, v = np.meshgrid(np.arange(0, 0.3, 0.01), np.arange(0, 0.2, 0.01))
-    bumpy = np.c_[0.02 * np.sin(20 * u.ravel()) + rng.normal(0, 1e-3, u.size), u.ravel(), v.ravel()]
-    a = face_flow(bumpy, 0, compat=True)
-    b = face_flow(bumpy, 0, compat=True)
-    assert a == b or (math.isnan(a) and math.isnan(b))  # deterministic
-    fixed = face_flow(bumpy, 0, compat=False)
-    assert math.isfinite(fixed) and fixed >= 0
+def test_view_facts_nan_flow_is_a_typed_skip():
+    # An exactly planar grid box: along a line of a face the coordinate w normal to the face never changes, so
+    # THOR's Δu/Δw divides by zero and the flows are NaN. THOR would silently take (front, side); we raise.
+    flat = _flat_box((0.6, 0.3, 0.1), cam2=(0.3, -5.0, 0.05), cam1=(0.3, -5.1, 0.05), step=0.03)
+    with pytest.raises(DegenerateFlow) as e:
+        view_facts(flat, n_layers=4, need_to_flip=True)
+    assert e.value.reason == "degenerate_flow" and e.value.context["code"] == 4
+    # the non-compat flow ignores non-finite gradients and decides
+    f = view_facts(flat, 4, True, FactsParams(flow_compat=False))
+    assert all(math.isfinite(x) for x in f.flows)
+
+
+def _reference_flow(points: np.ndarray, face: int, radius: float = 0.05) -> float:
+    """Spec §6.4 step 21, evaluated directly, point by point and line by line (getCurvatureKDTreeFaceWGrad +
+    getGrad + getGradRep): curvature = 3rd eigenvalue of np.linalg.eig of the unbiased covariance of the radius
+    ball / their sum; lines of equal ROUNDED coordinate in array order; u and w from the UNROUNDED points;
+    g = np.gradient(curv, u) * (diff(u) / diff(w)) with the last difference repeated; flow = IQR(|g1 + g2|)."""
+    from scipy.spatial import KDTree
+    from scipy.stats import iqr
+
+    tree = KDTree(points)
+    curv = np.zeros(len(points))
+    for i, p in enumerate(points):
+        m = np.nan_to_num(np.cov(points[tree.query_ball_point(p, radius)].T))
+        ev = np.linalg.eig(m)[0]
+        if ev.sum() != 0:
+            curv[i] = ev[2] / ev.sum()
+    rounded = np.round(points, 2)
+    line_u_w = {0: ((2, 1), (1, 2), 0), 1: ((2, 0), (0, 2), 1), 2: ((1, 0), (0, 1), 2)}[face % 3]
+    grads = []
+    for line_axis, u_axis in line_u_w[:2]:
+        g = np.zeros(len(points))
+        for value in np.unique(rounded[:, line_axis]):
+            idx = np.where(rounded[:, line_axis] == value)[0]
+            if len(idx) < 2:
+                continue
+            u, w, c = points[idx, u_axis], points[idx, line_u_w[2]], curv[idx]
+            # np.gradient with coordinates u (non-uniform spacing), first order at the ends
+            d = np.empty(len(idx))
+            d[0] = (c[1] - c[0]) / (u[1] - u[0])
+            d[-1] = (c[-1] - c[-2]) / (u[-1] - u[-2])
+            for k in range(1, len(idx) - 1):
+                h1, h2 = u[k] - u[k - 1], u[k + 1] - u[k]
+                d[k] = (-h2 / (h1 * (h1 + h2)) * c[k - 1] + (h2 - h1) / (h1 * h2) * c[k]
+                        + h1 / (h2 * (h1 + h2)) * c[k + 1])
+            du = np.append(np.diff(u), u[-1] - u[-2])
+            dw = np.append(np.diff(w), w[-1] - w[-2])
+            g[idx] = d * (du / dw)
+        grads.append(g)
+    return float(iqr(np.abs(grads[0] + grads[1])))
+
+
+@pytest.mark.parametrize("face", [0, 4, 2])
+def test_face_flow_uses_unrounded_u_and_w(face):
+    # A curved face sampled every 4 mm (scaled units): about two points share each rounded (2-decimal) coordinate,
+    # so the rounded u of a line repeat (the old rounded-u flow divided by zero: NaN). Shuffled: array order.
+    rng = np.random.default_rng(11 + face)
+    a, b = np.meshgrid(np.arange(0, 0.16, 0.004), np.arange(0, 0.12, 0.004), indexing="ij")
+    a = a.ravel() + rng.normal(0, 3e-4, a.size)
+    b = b.ravel() + rng.normal(0, 3e-4, b.size)
+    h = 0.01 * np.sin(25 * a) * np.cos(20 * b) + rng.normal(0, 2e-4, a.size)
+    axis = face % 3
+    pts = np.zeros((a.size, 3))
+    pts[:, axis] = h
+    pts[:, [k for k in range(3) if k != axis]] = np.c_[a, b]
+    pts = pts[rng.permutation(len(pts))]
+    r = np.round(pts, 2)
+    line, u_axis = {0: (2, 1), 1: (2, 0), 2: (1, 0)}[axis]
+    assert any(len(np.unique(r[r[:, line] == v, u_axis])) < np.sum(r[:, line] == v) for v in np.unique(r[:, line]))
+    flow = face_flow(pts, face, compat=True)
+    assert math.isfinite(flow)
+    expected = _reference_flow(pts, face)
+    assert flow == pytest.approx(expected, rel=1e-9)
+    # the order matters (THOR walks each line in array order): the same points sorted give another flow
+    srt = pts[np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))]
+    assert face_flow(srt, face, compat=True) == pytest.approx(_reference_flow(srt, face), rel=1e-9)
+    assert face_flow(srt, face, compat=True) != pytest.approx(flow, rel=1e-3)
+
+
+def test_view_facts_point_order_cloud_walks_the_input_order():
+    ext = (0.6, 0.3, 0.1)
+    rng = np.random.default_rng(5)
+    flat = _flat_box(ext, cam2=(0.3, -5.0, 0.05), cam1=(0.3, -5.1, 0.05), step=0.03)
+    flat[:-2] += rng.normal(0.0, 2e-4, flat[:-2].shape)
+    flat[:-2] -= flat[:-2].min(axis=0)
+    perm = rng.permutation(len(flat) - 2)  # flat row i came from input row perm[i]
+    inp = np.vstack([flat[:-2][np.argsort(perm)], flat[-2:]])  # the rows in input order
+    walked = view_facts(flat, 4, True, FactsParams(point_order="cloud"), input_index=perm)
+    direct = view_facts(inp, 4, True)
+    assert walked.flows == direct.flows
+    # canonical (default) ignores input_index
+    assert view_facts(flat, 4, True, input_index=perm).flows == view_facts(flat, 4, True).flows
+    assert walked.flows != view_facts(flat, 4, True).flows
+    with pytest.raises(ConfigError, match="point_order"):
+        FactsParams(point_order="pixel")
 
 
 def test_facts_params_validation():
@@ -225,10 +315,11 @@ def test_lazy_face_labels_give_the_same_decision(rng):
         ext = tuple(float(v) for v in np.sort(rng.uniform(0.05, 0.7, 3))[::-1])
         flat = _flat_box(ext, cam2=tuple(rng.uniform(-1, 1, 3) * 4), cam1=(0.0, 0.0, 0.0), step=0.05)
         flat[-2] = flat[-1] + rng.normal(size=3) * 0.1
+        flat[:-2] += rng.normal(0.0, 2e-4, flat[:-2].shape)  # scanned, not an exact grid (no NaN flows)
         lazy = view_facts(flat, 4, bool(rng.integers(2)), FactsParams())
         full = view_facts(flat, 4, lazy.need_to_flip, FactsParams(face_labels="always"))
-        assert (lazy.return_code, lazy.model_sets, lazy.face_areas, lazy.layer, lazy.selected_face) == \
-            (full.return_code, full.model_sets, full.face_areas, full.layer, full.selected_face)
+        assert (lazy.return_code, lazy.model_sets, lazy.face_areas, lazy.layers, lazy.selected_face) == \
+            (full.return_code, full.model_sets, full.face_areas, full.layers, full.selected_face)
         if needs_flow(lazy.return_code, lazy.face_areas):
             seen_flow += 1
             assert lazy.kept_faces == full.kept_faces and lazy.face_counts == full.face_counts

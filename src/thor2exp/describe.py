@@ -57,7 +57,9 @@ __all__ = [
 #: Version of what this module computes for given parameters. Bump it whenever a code change alters any
 #: descriptor, view fact or skip for the same inputs and parameters: it enters the descriptor cache keys, so
 #: entries computed by older code are not reused. 2: planar clouds get a 2-D-hull OBB instead of a skip.
-DESCRIBE_VERSION = 2
+#: 3: the flow rule takes u and w from the unrounded points (THOR's getGrad), a NaN flow is a DegenerateFlow skip,
+#: and the view facts' 0-based ``layer`` became the 1-based ``layers`` (the L of X_L) in the cached records.
+DESCRIBE_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -212,6 +214,12 @@ def canonical_order(cloud: ObjectCloud) -> ObjectCloud:
     Every downstream step is a function of the point SET, but float sums (centroids, covariances) depend on the
     row order at the ulp level; sorting first makes :func:`describe_cloud` exactly point-order invariant.
     """
+    return _apply_order(cloud, canonical_permutation(cloud))
+
+
+def canonical_permutation(cloud: ObjectCloud) -> np.ndarray | None:
+    """The row permutation of :func:`canonical_order` (sorted row i = ``cloud`` row ``order[i]``), or None when the
+    rows are sorted already."""
     p, c, b = cloud.points, cloud.colors, cloud.boundary
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     order = _stable_argsort(x)  # == np.argsort(x, kind="stable") (tested)
@@ -242,7 +250,14 @@ def canonical_order(cloud: ObjectCloud) -> ObjectCloud:
         if dup:  # full ties: the 7-key order
             order = np.lexsort((c[:, 2], c[:, 1], c[:, 0], b, p[:, 2], p[:, 1], p[:, 0]))
     if np.array_equal(order, np.arange(len(order))):
+        return None
+    return order
+
+
+def _apply_order(cloud: ObjectCloud, order: np.ndarray | None) -> ObjectCloud:
+    if order is None:
         return cloud
+    p, c, b = cloud.points, cloud.colors, cloud.boundary
     # np.take of whole rows is ~3x faster than p[order] on (N, 3); fresh arrays, frozen in place. A permutation of
     # a checked cloud passes the cloud checks: built without them (and without copies).
     rows = (np.take(p, order, axis=0), np.take(c, order, axis=0), b[order])
@@ -256,19 +271,24 @@ def describe_cloud(cloud: ObjectCloud, params: DescribeParams = DescribeParams()
     """Descriptors and view facts of one metric camera-frame object cloud (test path, spec §6.3-§6.4).
 
     ``cloud`` is used as it is (no voxel / radius filtering: :func:`~thor2exp.geometry.object_cloud` or
-    :func:`~thor2exp.geometry.filter_object_points` do that). ``palette``: a colour network (``phi``, ``set_ids``,
+    :func:`~thor2exp.geometry.filter_object_points` do that). Its rows are sorted first (:func:`canonical_order`),
+    so nothing depends on their order except the flow rule with ``facts.point_order=cloud``, which walks the
+    points in the order given. ``palette``: a colour network (``phi``, ``set_ids``,
     ``set_phi``, ``delta``) for TOPS2, or None. Raises an ``ObjectSkip`` subclass for degenerate objects.
     """
     if not isinstance(cloud, ObjectCloud):
         raise FrameInputError(f"describe_cloud needs an ObjectCloud, got {type(cloud).__name__}")
-    cloud = canonical_order(cloud)
+    order = canonical_permutation(cloud)
+    cloud = _apply_order(cloud, order)
     aligned = align_object(cloud, params.view)
     d = compute_descriptors(aligned.points, aligned.colors if palette is not None else None, palette,
                             params.descriptors, test_time=True)
     facts = None
     if params.compute_facts:
+        # point_order=cloud: the flow rule walks the points in the input cloud's order (THOR's order for clouds
+        # built with cloud.voxel_order=open3d); ``order`` maps each sorted row back to its input row.
         facts = view_facts(aligned.flat, d.n_layers, aligned.need_to_flip, params.facts, aligned.flip_counts,
-                           max_layers=params.max_layers)
+                           max_layers=params.max_layers, input_index=order)
     images, emb = _pad(d.images, d.embeddings, params.max_layers)
     return ObjectDescriptor(instance_id=cloud.instance_id, images=images, embeddings=emb, n_layers=int(d.n_layers),
                             need_to_flip=bool(aligned.need_to_flip), view=facts)

@@ -113,6 +113,13 @@ class DegenerateGeometry(ObjectSkip):
     reason = "degenerate_geometry"
 
 
+class DegenerateFlow(ObjectSkip):
+    """THOR's curvature "flow" rule (spec §6.4 step 21) gave NaN for a kept face (repeated coordinates on a line of
+    the face), so the model-set choice is undefined; THOR would silently take (front, side)."""
+
+    reason = "degenerate_flow"
+
+
 class CorruptInput(ObjectSkip):
     """A frame file of this object could not be decoded (counted per object when a reader is lenient)."""
 

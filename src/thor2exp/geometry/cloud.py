@@ -27,7 +27,8 @@ import numpy as np
 from ..camera import Intrinsics
 from ..errors import ConfigError, EmptyMask, NoValidDepth, TooFewPoints
 from ._checks import FrameInputError, check_frame
-from .filters import _check_outlier_params, _check_points, _check_voxel, radius_keep_columns, voxel_columns
+from .filters import (_check_outlier_params, _check_points, _check_voxel, open3d_voxel_rank, radius_keep_columns,
+                      voxel_columns)
 
 __all__ = [
     "CloudParams",
@@ -61,6 +62,11 @@ class CloudParams:
     * ``min_interior_points``: fewer surviving non-boundary points raise ``TooFewPoints`` (1: an object made
       of its contour pixels only has no surface to describe; THOR would go on with them, see
       docs/DEVIATIONS.md).
+    * ``voxel_order``: the order of the down-sampled non-boundary points in the cloud: ``"index"`` (default;
+      sorted by integer voxel index, deterministic) or ``"open3d"`` (the output order of Open3D 0.20's own
+      ``voxel_down_sample`` on the same points, i.e. THOR's order; costs one Open3D call per object). The
+      descriptors do not depend on it (``describe_cloud`` sorts the rows first); THOR's flow rule does, through
+      ``facts.point_order=cloud``.
     """
 
     depth_min_m: float = 0.26
@@ -72,6 +78,7 @@ class CloudParams:
     boundary_compat: bool = False
     min_points: int = 4
     min_interior_points: int = 1
+    voxel_order: str = "index"
 
     def __post_init__(self) -> None:
         for name in ("depth_min_m", "depth_max_m", "voxel_size_m", "outlier_radius_m"):
@@ -85,6 +92,9 @@ class CloudParams:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(f"cloud.{name}={v!r} must be an integer >= {lo}.")
+        if self.voxel_order not in ("index", "open3d"):
+            raise ConfigError(f"cloud.voxel_order={self.voxel_order!r} must be 'index' (sorted voxels) or 'open3d' "
+                              "(THOR's order).")
         for name in ("filter_outliers", "boundary_compat"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"cloud.{name} must be true or false, got {getattr(self, name)!r}.")
@@ -98,7 +108,8 @@ class ObjectCloud:
     ----------
     points:
         (N, 3) float64, metres, camera frame. Test path: the filtered non-boundary points first (sorted by voxel
-        index), then the boundary points (row-major pixel order).
+        index, or in Open3D's output order with ``CloudParams.voxel_order="open3d"``), then the boundary points
+        (row-major pixel order).
     colors:
         (N, 3) uint8 sRGB (voxel averages rounded half-to-even for down-sampled points, raw pixels otherwise).
     boundary:
@@ -321,7 +332,8 @@ def _assemble_cloud(black: tuple[np.ndarray, np.ndarray, np.ndarray], black_colo
 
     ``black``: (x, y, z) float64 columns of the non-boundary points in input order, ``black_colors`` their
     (N_b, 3) uint8 colours; ``red``: the boundary points' columns (any float, stored as float64) and (N_r, 3)
-    uint8 colours. The cloud holds the voxel means kept by the radius filter (voxel-index order), then ``red``.
+    uint8 colours. The cloud holds the voxel means kept by the radius filter (voxel-index order, or Open3D's with
+    ``params.voxel_order="open3d"``), then ``red``.
     ``trusted``: all points are known to be finite (checked by object_cloud), the cloud checks are skipped.
     """
     for c in (black_colors, red_colors):
@@ -332,11 +344,18 @@ def _assemble_cloud(black: tuple[np.ndarray, np.ndarray, np.ndarray], black_colo
     if len(black[0]):
         _check_voxel(params.voxel_size_m)
         means, counts, csums = voxel_columns(*black, params.voxel_size_m, black_colors)
+        rank = None
+        if params.voxel_order == "open3d":
+            rank = open3d_voxel_rank(*black, params.voxel_size_m, means)
         if params.filter_outliers:
             _check_outlier_params(params.outlier_nb_points, params.outlier_radius_m)
             keep = radius_keep_columns(*means, params.outlier_nb_points, params.outlier_radius_m)
             if not keep.all():
                 means, counts, csums = [a[keep] for a in means], counts[keep], [s[keep] for s in csums]
+                rank = None if rank is None else rank[keep]
+        if rank is not None:  # Open3D's order of the kept voxels (its radius filter keeps the input order)
+            o = np.argsort(rank)
+            means, counts, csums = [a[o] for a in means], counts[o], [s[o] for s in csums]
     n_black = len(counts)
     if n_black < params.min_interior_points:
         raise TooFewPoints(

@@ -7,7 +7,8 @@ On ``flatT`` (the aligned rows before the tilt, translated to the origin, marker
 * selected face: the reference normal most opposite to the optical axis v = normalize(cam2 − cam1);
 * kept faces: the selected one, then for each other axis the face (f or f + 3) with more points;
 * areas from the AABB extents, the 20 % comparison codes (0, 11, 12, 21, 22, 31, 32, 4), the model sets
-  (front / side / top) with the rare curvature "flow" rule, and the layer to use (``selectLayerForPred``).
+  (front / side / top) with the rare curvature "flow" rule, and the layer count L of the models to use
+  (``selectLayerForPred``'s 0-based l plus one).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DegenerateFlow
 from ._fast import col_max, col_min
 
 __all__ = [
@@ -55,9 +56,14 @@ class FactsParams:
       flow rule's face point sets come from that sample: an APPROXIMATION for speed, s times fewer KNN queries.
     * ``area_tolerance``: two areas are "similar" if (max − min) ≤ tolerance · max (THOR 0.20).
     * ``flow_radius``: the curvature neighbourhood of the flow rule (0.05 scaled units, self included).
-    * ``flow_compat``: ``True`` = THOR's flow exactly (``np.linalg.eig`` eigenvalues in LAPACK order, unsorted
-      lines, inf / NaN propagate); ``False`` = surface variation λ_min / Σλ, lines sorted by u with duplicate u
-      merged, IQR over finite values.
+    * ``flow_compat``: ``True`` = THOR's flow (``np.linalg.eig`` eigenvalues in LAPACK order, their real part;
+      lines walked in point order, inf propagates; a NaN flow raises ``DegenerateFlow``); ``False`` = surface
+      variation λ_min / Σλ, lines sorted by u with duplicate u merged, IQR over finite values.
+    * ``point_order``: the order in which the flow rule walks each face's points (THOR: array order).
+      ``"canonical"`` (default): the rows of ``flat`` as they are (``describe_cloud`` sorts them
+      lexicographically, so the result does not depend on the input order); ``"cloud"``: the order of the
+      object's input cloud (``view_facts``' ``input_index``), which with ``cloud.voxel_order=open3d`` is THOR's
+      (Open3D's voxel output, then the boundary points in pixel order). Only the flow rule depends on it.
     * ``layer_rule``: ``"code"`` (THOR: the reduced model only when flipped) or ``"symmetric"`` (A21: whenever
       either end of the long axis has boundary points).
     * ``face_labels``: ``"needed"`` (default) estimates normals and labels faces only when the decision consults
@@ -77,6 +83,7 @@ class FactsParams:
     flow_compat: bool = True
     layer_rule: str = "code"
     face_labels: str = "needed"
+    point_order: str = "canonical"
 
     def __post_init__(self) -> None:
         if self.face_labels not in ("needed", "always"):
@@ -95,6 +102,9 @@ class FactsParams:
             raise ConfigError(f"facts.knn_backend={self.knn_backend!r} must be 'open3d' or 'scipy'.")
         if not isinstance(self.flow_compat, bool):
             raise ConfigError("facts.flow_compat must be true or false.")
+        if self.point_order not in ("canonical", "cloud"):
+            raise ConfigError(f"facts.point_order={self.point_order!r} must be 'canonical' (sorted rows) or 'cloud' "
+                              "(the input cloud's order; THOR's with cloud.voxel_order=open3d).")
         if self.layer_rule not in ("code", "symmetric"):
             raise ConfigError(f"facts.layer_rule={self.layer_rule!r} must be 'code' or 'symmetric'.")
 
@@ -121,8 +131,9 @@ class ViewFacts:
         The camera-facing face id.
     extent:
         AABB extent (x, y, z) of the object rows of ``flatT`` (scaled units).
-    layer:
-        l, 0-based: the model with l + 1 layers is used (clamped to max_layers − 1).
+    layers:
+        L, the layer count of the models to use (their input X_L holds the first L layers), 1-based: THOR's
+        0-based ``selectLayerForPred`` l plus one (clamped to max_layers).
     n_layers:
         The object's true slice count.
     need_to_flip:
@@ -138,7 +149,7 @@ class ViewFacts:
     face_counts: tuple[int, int, int, int, int, int] | None
     selected_face: int
     extent: tuple[float, float, float]
-    layer: int
+    layers: int
     n_layers: int
     need_to_flip: bool
     flows: tuple[float, float, float] | None = None
@@ -149,7 +160,7 @@ class ViewFacts:
             "face_areas": list(self.face_areas),
             "kept_faces": None if self.kept_faces is None else list(self.kept_faces),
             "face_counts": None if self.face_counts is None else list(self.face_counts), "selected_face": self.selected_face,
-            "extent": list(self.extent), "layer": self.layer, "n_layers": self.n_layers,
+            "extent": list(self.extent), "layers": self.layers, "n_layers": self.n_layers,
             "need_to_flip": self.need_to_flip, "flows": None if self.flows is None else list(self.flows),
         }
 
@@ -158,7 +169,7 @@ class ViewFacts:
         return cls(int(d["return_code"]), tuple(d["model_sets"]), tuple(float(v) for v in d["face_areas"]),
                    None if d.get("kept_faces") is None else tuple(int(v) for v in d["kept_faces"]),
                    None if d.get("face_counts") is None else tuple(int(v) for v in d["face_counts"]),
-                   int(d["selected_face"]), tuple(float(v) for v in d["extent"]), int(d["layer"]),
+                   int(d["selected_face"]), tuple(float(v) for v in d["extent"]), int(d["layers"]),
                    int(d["n_layers"]), bool(d["need_to_flip"]),
                    None if d.get("flows") is None else tuple(float(v) for v in d["flows"]))
 
@@ -392,7 +403,9 @@ def _face_curvature(pts: np.ndarray, radius: float, compat: bool) -> np.ndarray:
         cov = cov / (lens - 1)[:, None, None]  # np.cov is unbiased; one neighbour -> NaN -> 0 as THOR
     cov = np.nan_to_num(cov, nan=0.0, posinf=0.0, neginf=0.0)
     if compat:
-        ev = np.linalg.eig(cov)[0].real  # LAPACK order, NOT sorted (THOR's quirk)
+        # LAPACK order, NOT sorted (THOR's quirk). np.linalg.eig (general geev) may return a complex-conjugate pair
+        # for nearly repeated eigenvalues; THOR then crashes in iqr, we keep the real part (docs/DEVIATIONS.md).
+        ev = np.linalg.eig(cov)[0].real
         third = ev[:, 2]
     else:
         ev = np.linalg.eigvalsh(cov)
@@ -402,17 +415,24 @@ def _face_curvature(pts: np.ndarray, radius: float, compat: bool) -> np.ndarray:
         return np.where(total != 0, third / np.where(total != 0, total, 1.0), 0.0)
 
 
-def _line_gradients(pr: np.ndarray, curv: np.ndarray, line_axis: int, u_axis: int, w_axis: int,
+def _line_gradients(pts: np.ndarray, keys: np.ndarray, curv: np.ndarray, u_axis: int, w_axis: int,
                     compat: bool) -> np.ndarray:
-    g = np.zeros(len(pr))
-    keys = pr[:, line_axis]
+    """One family of THOR's ``getGrad`` lines (spec §6.4 step 21): the points (N, 3) are grouped into lines by
+    ``keys`` (N,), the rounded (2-decimal) line coordinate; on each line with more than one point,
+    g = ``np.gradient(curv, u) * (Δu / Δw)`` with u = ``pts[:, u_axis]`` and w = ``pts[:, w_axis]`` taken from the
+    UNROUNDED points (THOR: ``points[idxes, ...]``), Δ = ``np.diff`` with its last value repeated. Points of
+    single-point lines keep 0.
+
+    ``compat=True`` walks each line in array order (THOR); ``False`` sorts it by u and merges equal u (mean w and
+    curvature), so that no division by a zero Δu occurs."""
+    g = np.zeros(len(pts))
     order = np.argsort(keys, kind="stable")  # groups of equal rounded coordinate, array order inside
     ks = keys[order]
     bounds = np.flatnonzero(np.diff(ks) != 0) + 1
     for grp in np.split(order, bounds):
         if len(grp) < 2:
             continue
-        u, w, c = pr[grp, u_axis], pr[grp, w_axis], curv[grp]
+        u, w, c = pts[grp, u_axis], pts[grp, w_axis], curv[grp]
         if not compat:
             su = np.argsort(u, kind="stable")
             u, w, c = u[su], w[su], c[su]
@@ -440,7 +460,11 @@ def face_flow(points: np.ndarray, face: int, radius: float = 0.05, compat: bool 
     """THOR's curvature "flow" of one face's points (N, 3) (scaled, translated flatT frame; spec §6.4 step 21).
 
     Curvature per point from its radius neighbourhood; gradients along the two families of lines of equal
-    rounded (2-decimal) coordinate; flow = IQR(|grads1 + grads2|). 9999 for an empty face.
+    rounded (2-decimal) coordinate, with u and w the unrounded coordinates; flow = IQR(|grads1 + grads2|).
+    9999 for an empty face. The points are used in the given order (THOR walks each line in array order).
+
+    ``compat=True`` can return NaN or inf for degenerate faces (equal u or w values on a line, as in THOR);
+    :func:`view_facts` turns a NaN flow into a :class:`~thor2exp.errors.DegenerateFlow` skip.
     """
     if len(points) == 0:
         return FLOW_EMPTY
@@ -448,8 +472,8 @@ def face_flow(points: np.ndarray, face: int, radius: float = 0.05, compat: bool 
     curv = _face_curvature(pts, radius, compat)
     pr = np.round(pts, 2)
     (l1, u1), (l2, u2), w = _FLOW_AXES[face % 3]
-    g1 = _line_gradients(pr, curv, l1, u1, w, compat)
-    g2 = _line_gradients(pr, curv, l2, u2, w, compat)
+    g1 = _line_gradients(pts, pr[:, l1], curv, u1, w, compat)
+    g2 = _line_gradients(pts, pr[:, l2], curv, u2, w, compat)
     with np.errstate(invalid="ignore"):
         mag = np.abs(g1 + g2)
     if compat:
@@ -471,14 +495,17 @@ def _iqr(x: np.ndarray) -> float:
 
 def view_facts(flat: np.ndarray, n_layers: int, need_to_flip: bool, params: FactsParams = FactsParams(),
                flip_counts: tuple[int, int] = (0, 0), max_layers: int = 7,
-               normals: np.ndarray | None = None) -> ViewFacts:
+               normals: np.ndarray | None = None, input_index: np.ndarray | None = None) -> ViewFacts:
     """The view facts of one aligned object (spec §6.4 steps 15-22).
 
     ``flat``: (N + 2, 3) float64 THOR's flatT (object rows + cam1 + cam2; scaled units, translated).
     ``n_layers``: the object's slice count; ``max_layers``: the library's layer count (THOR 7; the chosen layer
     is clamped to max_layers − 1). ``flip_counts``: boundary points at the (low, high) x ends (for the
     symmetric layer rule). ``normals`` may be given to skip the estimate: one per labelled row, i.e. (N, 3) or
-    (ceil(N / normal_stride), 3), oriented towards cam2.
+    (ceil(N / normal_stride), 3), oriented towards cam2. ``input_index`` (N,) int: the row of the object's input
+    cloud that each object row of ``flat`` came from (``describe_cloud``'s sort permutation); with
+    ``params.point_order="cloud"`` the flow rule walks the face points in that order (None: ``flat``'s rows are in
+    input order already). Raises :class:`~thor2exp.errors.DegenerateFlow` if the flow rule gives a NaN flow.
     """
     flat = np.asarray(flat, dtype=np.float64)
     obj = flat[:-2]
@@ -500,18 +527,27 @@ def view_facts(flat: np.ndarray, n_layers: int, need_to_flip: bool, params: Fact
     if flow_needed or params.face_labels == "always":
         if normals is None:
             normals = estimate_normals(flat, params.knn, cam2, params.knn_backend, n_query=len(obj), stride=step)
-        face_pts = obj if step == 1 else obj[::step]
-        labels = face_labels(normals[:len(face_pts)])
+        rows = np.arange(0, len(obj), step)  # the labelled object rows
+        labels = face_labels(normals[:len(rows)])
         counts = np.bincount(labels, minlength=6)
         keep = [sel] + [f if counts[f] > counts[f + 3] else f + 3 for f in axes[1:]]
         if flow_needed:
-            flows = tuple(face_flow(face_pts[labels == f], f, params.flow_radius, params.flow_compat) for f in keep)
+            if params.point_order == "cloud" and input_index is not None:
+                walk = np.argsort(np.asarray(input_index)[rows], kind="stable")  # labelled rows in input order
+                rows, labels = rows[walk], labels[walk]
+            flows = tuple(face_flow(obj[rows[labels == f]], f, params.flow_radius, params.flow_compat)
+                          for f in keep)
+            if any(math.isnan(x) for x in flows):
+                raise DegenerateFlow(
+                    f"the flow rule gave NaN for kept faces {keep} (flows {flows}): a face has repeated coordinates "
+                    "on one of its lines, so THOR's model-set choice is undefined",
+                    code=code, faces=tuple(keep))
     sets = choose_model(code, areas, flows)
     low, high = flip_counts
-    layer = select_layer(n_layers, need_to_flip, max_layers, occluded_any_end=(low > 0 or high > 0),
-                         rule=params.layer_rule)
+    l = select_layer(n_layers, need_to_flip, max_layers, occluded_any_end=(low > 0 or high > 0),
+                     rule=params.layer_rule)
     return ViewFacts(return_code=code, model_sets=sets, face_areas=areas,
                      kept_faces=None if keep is None else tuple(keep),
                      face_counts=None if counts is None else tuple(int(c) for c in counts), selected_face=sel,
-                     extent=tuple(float(e) for e in ext), layer=layer, n_layers=int(n_layers),
+                     extent=tuple(float(e) for e in ext), layers=l + 1, n_layers=int(n_layers),
                      need_to_flip=bool(need_to_flip), flows=flows)

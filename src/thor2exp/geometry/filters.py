@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import ConfigError
 from ._fast import col_max, col_min
 
-__all__ = ["voxel_down_sample", "voxel_indices", "radius_outlier_mask", "radius_counts_exact"]
+__all__ = ["voxel_down_sample", "voxel_indices", "open3d_voxel_rank", "radius_outlier_mask", "radius_counts_exact"]
 
 # Cells per radius of the bounding grid: 6 gives 69 z-columns for the lower bound (169 for the upper one, only
 # evaluated where the lower bound does not keep the cell); the bounds then decide ~97-99 % of the points of a
@@ -163,6 +163,35 @@ def voxel_columns(x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel: float, col
     if colors is not None:
         csums = _color_sums(inverse, colors, m, int(counts_i.max()))
     return means, counts, csums
+
+
+def open3d_voxel_rank(x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel: float, means: list[np.ndarray]
+                      ) -> np.ndarray:
+    """Position (M,) int64 of each voxel of :func:`voxel_columns` (voxel-index order) in the output of Open3D's own
+    ``PointCloud.voxel_down_sample`` on the same points: THOR's point order (spec §6.2 step 7), which is the
+    iteration order of Open3D's hash map and cannot be derived from the voxel indices alone.
+
+    ``x``, ``y``, ``z``: the (N,) input columns in input order (THOR: row-major pixel order); ``means``: their
+    voxel means ``[mx, my, mz]`` from :func:`voxel_columns`. Open3D's means are the same floats (same anchoring,
+    input-order sums), so the two outputs are matched exactly; a mismatch (another Open3D build) raises
+    ``RuntimeError`` rather than returning a guessed order.
+    """
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.stack([x, y, z], axis=1)))
+    theirs = np.asarray(pc.voxel_down_sample(float(voxel)).points)
+    mine = np.stack(means, axis=1)
+    if theirs.shape != mine.shape:
+        raise RuntimeError(f"Open3D's voxel_down_sample gave {len(theirs)} voxels, this implementation {len(mine)}; "
+                           f"the Open3D point order cannot be reproduced with Open3D {o3d.__version__}")
+    a = np.lexsort((mine[:, 2], mine[:, 1], mine[:, 0]))
+    b = np.lexsort((theirs[:, 2], theirs[:, 1], theirs[:, 0]))
+    if not np.array_equal(mine[a], theirs[b]):
+        raise RuntimeError("Open3D's voxel means differ from this implementation's; the Open3D point order cannot "
+                           f"be matched with Open3D {o3d.__version__} (THOR's parity set used 0.20.0)")
+    rank = np.empty(len(a), dtype=np.int64)
+    rank[a] = b
+    return rank
 
 
 def _color_sums(inverse: np.ndarray, colors: np.ndarray, m: int, max_count: int) -> list[np.ndarray]:
