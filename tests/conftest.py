@@ -12,6 +12,30 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_MESHES = REPO.parent / "shared" / "assets" / "meshes"
 
 
+def shared_dir() -> Path:
+    """The shared folder beside the checkout (meshes, the THOR parity set): ``$THOR2EXP_SHARED``, else
+    ``<repo>/../shared``."""
+    env = os.environ.get("THOR2EXP_SHARED")
+    return Path(env) if env else REPO.parent / "shared"
+
+
+def require_shared(path: Path, what: str) -> Path:
+    """``path`` if it exists; otherwise skip the test, or FAIL it on CI (``CI=true``), where the shared folder must
+    be provided (set THOR2EXP_SHARED)."""
+    if path.exists():
+        return path
+    msg = f"{what} not found at {path} (set THOR2EXP_SHARED to the shared folder)"
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
+@pytest.fixture
+def parity_dir() -> Path:
+    """``<shared>/parity``: the THOR reference outputs on 8 primitive UW-IS frames (see its README)."""
+    return require_shared(shared_dir() / "parity" / "expected_facts.json", "THOR parity set").parent
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)

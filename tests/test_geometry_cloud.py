@@ -219,3 +219,32 @@ def test_canonical_order_run_local_sort_equals_full_lexsort():
             o = np.lexsort((c[:, 2], c[:, 1], c[:, 0], b, p[:, 2], p[:, 1], p[:, 0]))
         r = canonical_order(ObjectCloud(p, c, b, 1))
         assert np.array_equal(r.points, p[o]) and np.array_equal(r.colors, c[o]) and np.array_equal(r.boundary, b[o])
+
+
+def test_voxel_order_open3d_is_open3ds_own_output_order():
+    """cloud.voxel_order=open3d: the down-sampled points in the order of Open3D's own voxel_down_sample +
+    remove_radius_outlier on the non-boundary points in pixel order (THOR's cloud, spec §6.2 steps 4-8)."""
+    o3d = pytest.importorskip("open3d")
+    rgb, depth, labels, K = _plate_frame(box=(0, 80, 30, 130))  # the top row is a cut: boundary points
+    rr, cc = np.mgrid[0:labels.shape[0], 0:labels.shape[1]]
+    depth = np.where(labels == 7, depth + 0.02 * np.sin(cc / 9.0) * np.cos(rr / 11.0), 0.0)  # a curved surface
+    a = object_cloud(rgb, depth, labels, 7, K, CloudParams())
+    b = object_cloud(rgb, depth, labels, 7, K, CloudParams(voxel_order="open3d"))
+    nb = int(b.boundary.sum())
+    assert nb == 100 and b.boundary[-nb:].all() and not b.boundary[:-nb].any()
+    np.testing.assert_array_equal(a.points[-nb:], b.points[-nb:])  # boundary points: pixel order in both
+    black = ~occlusion_boundary_mask(labels, depth, 7) & (labels == 7)
+    r, c = np.nonzero(black)  # row-major pixel order
+    z = depth[r, c]
+    pts = np.c_[((c - K.cx) * z) / K.fx, ((r - K.cy) * z) / K.fy, z]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(0.003)
+    ref = np.asarray(pc.remove_radius_outlier(220, 0.05)[0].points)
+    assert len(ref) == len(b) - nb > 500
+    np.testing.assert_array_equal(b.points[:-nb], ref)
+    # the same points and colours as the default cloud, only in another order
+    assert not np.array_equal(a.points[:-nb], b.points[:-nb])
+    oa, ob = np.lexsort(a.points.T[::-1]), np.lexsort(b.points.T[::-1])
+    np.testing.assert_array_equal(a.points[oa], b.points[ob])
+    np.testing.assert_array_equal(a.colors[oa], b.colors[ob])
+    with pytest.raises(ConfigError, match="voxel_order"):
+        CloudParams(voxel_order="hash")

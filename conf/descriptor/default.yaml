@@ -1,6 +1,7 @@
 # thor2exp.describe.DescribeParams: frame -> object clouds -> view normalisation -> TOPS / TOPS2 + view facts.
 # Key names equal the dataclass fields (build_params(DescribeParams, cfg.descriptor, "descriptor")); a misspelt
 # key fails. Values = the THOR reference (thor-reference-spec.md); section numbers refer to that spec.
+# descriptor=reference (reference.yaml) switches on every reproduction of THOR's test code (README, DEVIATIONS).
 cloud:                      # §6.2 object cloud at test time (metres)
   depth_min_m: 0.26         # depth window, inclusive (THOR 260-2500 mm)
   depth_max_m: 2.5
@@ -11,6 +12,7 @@ cloud:                      # §6.2 object cloud at test time (metres)
   boundary_compat: false    # true: THOR's border quirks (top/left not cuts, wrap-around neighbours)
   min_points: 4             # fewer cloud points -> TooFewPoints
   min_interior_points: 1    # fewer surviving non-boundary points -> TooFewPoints
+  voxel_order: index        # index: down-sampled points sorted by voxel index | open3d: Open3D's output order (THOR)
 view:                       # §3.2 view normalisation, §6.3 final transforms
   scale: 2.5                # sigma_s
   order: code               # code: VN in metres then x2.5 (THOR test code) | scale_first (THOR2 paper)
@@ -39,6 +41,7 @@ facts:                      # §6.4 view facts
   flow_compat: true         # THOR's flow exactly (unsorted eig etc.)
   layer_rule: code          # code | symmetric (A21)
   face_labels: needed       # needed: normals only when the flow rule runs (same decision) | always (THOR, diagnostics)
+  point_order: canonical    # order the flow rule walks the points: canonical (sorted rows) | cloud (input; THOR's)
 descriptors:                # thor2exp.descriptors.DescriptorParams (§4.2-§4.5, §8)
   slices:
     xy_decimals: 2
