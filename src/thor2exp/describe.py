@@ -339,7 +339,7 @@ def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, int
     Returns
     -------
     :class:`FrameResult`: ``objects`` in id order, ``skipped`` = [(id, ObjectSkip)] (EmptyMask, NoValidDepth,
-    TooFewPoints, DegenerateGeometry, RasterOverflow, ExtentOverflow, EmptyDiagram).
+    TooFewPoints, DegenerateGeometry, RasterOverflow, ExtentOverflow, EmptyDiagram, DegenerateFlow).
     """
     rgb, depth_m, labels, boxes, ids = frame_plan(rgb, depth_m, labels, intrinsics, instance_ids)
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
