@@ -56,10 +56,10 @@ def measure(root: Path, base: str = "default") -> dict:
     skips = {m: Counter() for m in modes}
     diffs = []
     for fid in reader.frame_ids():
-        frame = reader.load(fid)
-        ids = sorted(frame.instances)
-        if not ids:
+        frame = reader.load_or_skip(fid)  # a corrupt frame is counted in reader.skips
+        if frame is None or not frame.instances:
             continue
+        ids = sorted(frame.instances)
         res = {m: describe_frame(frame.rgb, frame.depth_m, frame.labels, frame.intrinsics, p, instance_ids=ids)
                for m, p in modes.items()}
         for m, r in res.items():
@@ -81,7 +81,8 @@ def measure(root: Path, base: str = "default") -> dict:
             "flow_rule_objects": n_flow, "model_sets_differ": n_diff,
             "differ_of_flow_objects": (n_diff / n_flow) if n_flow else None,
             "differ_of_all_objects": (n_diff / n_obj) if n_obj else None,
-            "skips": {m: dict(c) for m, c in skips.items()}, "differences": diffs}
+            "skips": {m: dict(c) for m, c in skips.items()}, "reader_skips": dict(reader.skips.by_reason),
+            "differences": diffs}
 
 
 def compare_presets(root: Path) -> dict:
@@ -100,10 +101,10 @@ def compare_presets(root: Path) -> dict:
     reader = UWISReader(root)
     n = Counter()
     for fid in reader.frame_ids():
-        frame = reader.load(fid)
-        ids = sorted(frame.instances)
-        if not ids:
+        frame = reader.load_or_skip(fid)
+        if frame is None or not frame.instances:
             continue
+        ids = sorted(frame.instances)
         got = {m: {d.instance_id: d for d in describe_frame(frame.rgb, frame.depth_m, frame.labels,
                                                              frame.intrinsics, p, instance_ids=ids).objects}
                for m, p in modes.items()}

@@ -128,3 +128,19 @@ def test_reference_preset_walks_the_flow_in_thors_point_order(parity_root):
     sorted_flows = describe_cloud(cloud, build_params(DescribeParams, {**PRESET, "facts": {
         **PRESET["facts"], "point_order": "canonical"}})).view.flows
     assert sorted_flows != d.view.flows
+
+
+def test_flow_order_script_on_the_parity_set(parity_root, tmp_path):
+    """scripts/flow_order.py (the point-order figure of docs/DEVIATIONS.md) as a user runs it: on the parity set
+    the 3 flow-rule objects get THOR's sets in both orders, so no choice differs."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "order.json"
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, str(REPO / "scripts" / "flow_order.py"), str(parity_root), "--base",
+                           "reference", "--json", str(out)], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert (res["frames"], res["objects_in_both"], res["flow_rule_objects"], res["model_sets_differ"]) == (8, 35, 3, 0)
+    assert res["skips"] == {"project": {}, "thor": {}} and res["differences"] == []
