@@ -60,3 +60,11 @@ def cache() -> None:
     from thor2exp.cache.app import main as cache_main
 
     raise SystemExit(cache_main())
+
+
+@hydra.main(config_path=CONF_DIR, config_name="train_app", version_base="1.3")
+def train(cfg: DictConfig) -> None:
+    """Train the M1 / M2 view-set model libraries (thor2-train)."""
+    from thor2exp.models.app import run_train
+
+    run_train(cfg, _run_dir())
