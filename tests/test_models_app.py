@@ -187,7 +187,7 @@ def test_killed_run_resumes_from_its_checkpoint(lib, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert ckpt.exists(), proc.stderr.read().decode()[-2000:]
-    saved_epoch = torch.load(str(ckpt), map_location="cpu", weights_only=False)["epoch"]
+    saved_epoch = torch.load(str(ckpt), map_location="cpu", weights_only=True)["epoch"]
     assert saved_epoch < 14
     assert not (ckpt.parent.parent.parent / "L1" / "model.json").exists()
     run_train(compose_cfg(over), tmp_path / "rerun")  # the rerun (in-process: one interpreter start less)
@@ -261,3 +261,20 @@ def test_multirun_launchers_train_the_six_jobs(lib, tmp_path, launcher):
     lib_models = ModelLibrary.load(tmp_path / "library")
     assert sorted(lib_models) == sorted((f, v, 1) for f in ("m1", "m2") for v in ("front", "side", "top"))
     assert len([p for p in (tmp_path / "sweep").iterdir() if p.is_dir() and p.name.isdigit()]) == 6
+
+
+def test_sigint_and_sigterm_stop_without_a_model_folder_and_keep_the_checkpoint(lib, tmp_path):
+    over = base_overrides(lib, tmp_path, "family=m1", "view_set=top", "layers=[1]", "train.epochs=300")
+    ckpt = tmp_path / "library" / "m1" / "top" / "_work" / "L1" / "last.ckpt"
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        ckpt.unlink(missing_ok=True)
+        proc = subprocess.Popen([sys.executable, "-m", "thor2exp.models", *over], env=_env(tmp_path), cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        t0 = time.time()
+        while not ckpt.exists() and proc.poll() is None and time.time() - t0 < 120:
+            time.sleep(0.02)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode != 0 and ckpt.exists(), (sig, err[-2000:])
+        assert not (tmp_path / "library" / "m1" / "top" / "L1").exists()
+        assert "no model folder was written" in err and str(ckpt) in err

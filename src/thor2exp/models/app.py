@@ -25,14 +25,18 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from ..config import to_plain
-from ..errors import ConfigError, require_keys
+from ..errors import ConfigError, Thor2Error, require_keys
 from ..runinfo import atomic_write_text, git_commit, write_run_info
 from .data import FAMILIES, LibraryData, library_data
 from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model
 from .mlp import MLPParams
 from .training import LibraryModule, TrainParams
 
-__all__ = ["run_train", "TRAINER_NAMES", "LOGGER_NAMES", "build_trainer_kwargs", "build_logger"]
+__all__ = ["run_train", "TrainingInterrupted", "TRAINER_NAMES", "LOGGER_NAMES", "build_trainer_kwargs", "build_logger"]
+
+class TrainingInterrupted(Thor2Error):
+    """Training stopped before its last epoch (SIGINT / SIGTERM); the checkpoint is kept for a resume."""
+
 
 _APP_KEYS = ("dataset", "descriptor", "colornet", "model", "train", "trainer", "logger", "hydra", "family",
              "view_set", "layers", "library_dir", "cache_dir", "seed", "split", "batch_size", "num_workers", "group",
@@ -154,7 +158,7 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
     if resume:
         import torch
 
-        saved = torch.load(str(ckpt), map_location="cpu", weights_only=False).get("hyper_parameters", {})
+        saved = torch.load(str(ckpt), map_location="cpu", weights_only=True).get("hyper_parameters", {})
         if {k: saved.get(k) for k in hparams} != json.loads(json.dumps(hparams)):
             raise ConfigError(f"{ckpt}: the interrupted run had other settings than this one; delete {work} to "
                               f"start these models afresh")
@@ -167,12 +171,20 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
                         enable_progress_bar=bool(c.get("progress", True)),
                         **build_trainer_kwargs(c.get("trainer")))
     t0 = time.perf_counter()
-    trainer.fit(module, datamodule=data.datamodule, ckpt_path=str(ckpt) if resume else None)
+    try:
+        trainer.fit(module, datamodule=data.datamodule, ckpt_path=str(ckpt) if resume else None, weights_only=True)
+    except (KeyboardInterrupt, SystemExit) as e:
+        # Lightning turns SIGINT into a graceful stop + exit(1) and SIGTERM into exit(0): never a success here
+        raise TrainingInterrupted(
+            f"training of {family}/{view_set}/{name} was interrupted ({type(e).__name__}); no model folder was "
+            f"written. Rerun the same command to resume from {ckpt}"
+            + ("" if ckpt.is_file() else " (no checkpoint yet: it restarts)")) from e
     if logger is not None and hasattr(logger, "experiment") and type(logger).__name__ == "WandbLogger":
         logger.experiment.finish()
     if trainer.interrupted or trainer.current_epoch < train_cfg.epochs:
-        raise KeyboardInterrupt(f"training of {family}/{view_set}/{name} was interrupted at epoch "
-                                f"{trainer.current_epoch}; rerun to resume from {ckpt}")
+        raise TrainingInterrupted(f"training of {family}/{view_set}/{name} was stopped at epoch "
+                                  f"{trainer.current_epoch} of {train_cfg.epochs} (a signal); no model folder was "
+                                  f"written. Rerun the same command to resume from {ckpt}")
     seconds = time.perf_counter() - t0
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     out = []
