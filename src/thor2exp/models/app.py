@@ -27,7 +27,7 @@ from typing import Any, Mapping, Sequence
 from ..config import to_plain
 from ..errors import ConfigError, Thor2Error, require_keys
 from ..runinfo import atomic_write_text, git_commit, write_run_info
-from .data import FAMILIES, LibraryData, library_data
+from .data import FAMILIES, LibraryData, library_data, with_nonfinite_count
 from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model
 from .mlp import MLPParams
 from .training import LibraryModule, TrainParams
@@ -260,12 +260,13 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                                 colornet=colornet, split=c.get("split"), batch_size=int(c.get("batch_size", 32)),
                                 seed=seed, num_workers=int(c.get("num_workers", 0)),
                                 prepare=bool(c.get("prepare", True)) and rank == 0, prepare_workers=int(c.get("prepare_workers", 1)),
-                                progress=bool(c.get("progress", True)) and rank == 0)
+                                progress=bool(c.get("progress", True)) and rank == 0, count=False)
             want = list(range(1, data.max_layers + 1)) if c.get("layers") is None else [int(v) for v in c["layers"]]
             if any(v < 1 for v in want):
                 raise ConfigError(f"train_app.layers={want}: layer counts start at 1")
             done = [v for v in want if _finished(model_dir(lib_dir, family, view_set, v), data, seed)]
-            jobs.append((data, want, [v for v in want if v not in done]))
+            todo = [v for v in want if v not in done]
+            jobs.append((with_nonfinite_count(data) if todo else data, want, todo))
     n_todo = sum(len(t) for _, _, t in jobs)
     bar = None
     if rank == 0 and bool(c.get("progress", True)):
@@ -304,7 +305,8 @@ def _format_summary(s: Mapping[str, Any]) -> str:
     for j in s["jobs"]:
         lines.append(f"  {j['family']}/{j['view_set']:<6} L_max={j['max_layers']} trained {j['trained'] or '-'} "
                      f"skipped {j['skipped'] or '-'}  samples {j['samples']} (missing {j['missing_samples']}), "
-                     f"non-finite values replaced {j['nonfinite_replaced']}")
+                     f"non-finite values replaced "
+                     f"{'(not counted: nothing to train)' if j['nonfinite_replaced'] is None else j['nonfinite_replaced']}")
     for t in s["trained"]:
         m = t["metrics"]
         acc = m.get("val/acc")

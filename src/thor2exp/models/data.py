@@ -8,14 +8,14 @@ reads the first l·per_layer_dim columns of the same batches), with the facts a 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import numpy as np
 
 from ..errors import CacheError, ConfigError
 
-__all__ = ["FAMILIES", "LibraryData", "library_data", "count_nonfinite"]
+__all__ = ["FAMILIES", "LibraryData", "library_data", "count_nonfinite", "with_nonfinite_count"]
 
 #: family -> descriptor kind: M1 = TOPS, M2 = TOPS2 (THOR2).
 FAMILIES = {"m1": "tops", "m2": "tops2"}
@@ -44,7 +44,7 @@ class LibraryData:
     descriptor_key: str
     colornet_key: str | None
     cache_path: str
-    nonfinite: int
+    nonfinite: int | None
     summary: Mapping[str, Any] = field(default_factory=dict)
     datamodule: Any = None
 
@@ -67,19 +67,20 @@ def count_nonfinite(images, embeddings, rows: np.ndarray, layers: int, chunk: in
 def library_data(family: str, view_set: str, root: str, cache_dir: str, *, descriptor: Mapping[str, Any] | None = None,
                  colornet: Mapping[str, Any] | None = None, split: Mapping[str, Any] | None = None,
                  batch_size: int = 32, seed: int = 0, num_workers: int = 0, prepare: bool = True,
-                 prepare_workers: int = 1, progress: bool = False) -> LibraryData:
+                 prepare_workers: int = 1, progress: bool = False, count: bool = True) -> LibraryData:
     """Prepare (``prepare=True``) or only load the descriptor cache and set up X_Lmax of (family, view set).
 
-    Raises :class:`ConfigError` for an unknown family, a class without training samples, or a missing /
+    ``count=False`` leaves :attr:`LibraryData.nonfinite` None (it reads every descriptor once; see
+    :func:`with_nonfinite_count`). Raises :class:`ConfigError` for an unknown family, a class without training samples, or a missing /
     corrupt cache when ``prepare=False`` (naming the entry and the command that builds it).
     """
-    from ..data import cache as cache_mod
+    from .. import cache as cache_mod
     from ..data.datamodules import SyntheticLibraryDataModule
 
     if family not in FAMILIES:
         raise ConfigError(f"family={family!r}: choose one of {list(FAMILIES)} (m1 = TOPS, m2 = TOPS2)")
     kind = FAMILIES[family]
-    common = dict(view_set=view_set, descriptor=kind, describe=descriptor, colornet=colornet, split=split,
+    common = dict(view_set=view_set, features=kind, descriptor=descriptor, colornet=colornet, split=split,
                   batch_size=batch_size, shuffle_seed=int(seed), num_workers=num_workers,
                   prepare_workers=prepare_workers, progress=progress)
     probe = SyntheticLibraryDataModule(str(root), str(cache_dir), layers=1, **common)
@@ -108,8 +109,17 @@ def library_data(family: str, view_set: str, root: str, cache_dir: str, *, descr
 
         colornet_key = params_key(dm.colornet)
     emb = dm.train_set.embeddings if kind == "tops2" else None
-    nonfinite = count_nonfinite(dm.train_set.images, emb, dm.rows.rows, max_layers)
+    nonfinite = count_nonfinite(dm.train_set.images, emb, dm.rows.rows, max_layers) if count else None
     return LibraryData(family=family, view_set=view_set, kind=kind, class_names=tuple(dm.class_names),
                        per_layer_dim=int(dm.input_dim // max_layers), max_layers=max_layers,
                        descriptor_key=str(entry.key), colornet_key=colornet_key, cache_path=str(entry.path),
                        nonfinite=nonfinite, summary=dm.summary(), datamodule=dm)
+
+
+def with_nonfinite_count(data: LibraryData) -> LibraryData:
+    """``data`` with :attr:`LibraryData.nonfinite` counted (once; a no-op when it is already known)."""
+    if data.nonfinite is not None:
+        return data
+    dm = data.datamodule
+    emb = dm.train_set.embeddings if data.kind == "tops2" else None
+    return replace(data, nonfinite=count_nonfinite(dm.train_set.images, emb, dm.rows.rows, data.max_layers))
