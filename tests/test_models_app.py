@@ -20,7 +20,7 @@ from safetensors.torch import load_file, save_file
 from fabricate import make_synthetic_library
 from thor2exp.errors import ConfigError
 from thor2exp.models.app import run_train
-from thor2exp.models.data import library_data
+from thor2exp.models.data import check_training_classes, library_data
 from thor2exp.models.library import ModelLibrary, load_model
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,6 +68,14 @@ def test_library_data_adapter(lib):
     assert d.colornet_key == lib["net"]["key"] and d.nonfinite == 0
     x, y = next(iter(d.datamodule.train_dataloader()))
     assert x.shape[1] == d.max_layers * d.per_layer_dim
+
+
+def test_a_class_without_training_samples_is_an_error_naming_it(lib):
+    check_training_classes(np.array([0, 1, 1, 0]), ("red_box", "blue_slab"), "top", "entry")
+    with pytest.raises(ConfigError, match=r"view set 'top' of /c/e: no training samples for class\(es\) \['blue_slab'\]"):
+        check_training_classes(np.array([0, 0, 2]), ("red_box", "blue_slab", "mug"), "top", "/c/e")
+    with pytest.raises(ConfigError, match="unknown_family|family='m3'"):
+        library_data("m3", "top", str(lib["views"]), str(lib["cache"]))
 
 
 def test_train_app_library_load_skip_and_metrics(lib, tmp_path, capsys):

@@ -15,7 +15,8 @@ import numpy as np
 
 from ..errors import CacheError, ConfigError
 
-__all__ = ["FAMILIES", "LibraryData", "library_data", "count_nonfinite", "with_nonfinite_count"]
+__all__ = ["FAMILIES", "LibraryData", "library_data", "check_training_classes", "count_nonfinite",
+           "with_nonfinite_count"]
 
 #: family -> descriptor kind: M1 = TOPS, M2 = TOPS2 (THOR2).
 FAMILIES = {"m1": "tops", "m2": "tops2"}
@@ -51,6 +52,16 @@ class LibraryData:
     @property
     def n_classes(self) -> int:
         return len(self.class_names)
+
+
+def check_training_classes(labels: np.ndarray, class_names, view_set: str, where: str) -> None:
+    """Every class must have training samples (a model cannot learn a class it never sees)."""
+    counts = np.bincount(np.asarray(labels, dtype=np.int64), minlength=len(class_names))
+    empty = [class_names[i] for i in np.flatnonzero(counts == 0)]
+    if empty:
+        raise ConfigError(f"view set {view_set!r} of {where}: no training samples for class(es) {empty}; render and "
+                          f"describe their views (their views were all skipped or missing), or drop the objects "
+                          f"from the library")
 
 
 def count_nonfinite(images, embeddings, rows: np.ndarray, layers: int, chunk: int = 2048) -> int:
@@ -98,11 +109,7 @@ def library_data(family: str, view_set: str, root: str, cache_dir: str, *, descr
     max_layers = int(min(max(int(n_layers.max()) if len(n_layers) else 1, 1), stored))
     dm = SyntheticLibraryDataModule(str(root), str(cache_dir), layers=max_layers, **common)
     dm.setup("fit")
-    counts = np.bincount(dm.train_set.labels, minlength=dm.n_classes)
-    empty = [dm.class_names[i] for i in np.flatnonzero(counts == 0)]
-    if empty:
-        raise ConfigError(f"view set {view_set!r} of {entry.path}: no training samples for class(es) {empty}; "
-                          f"render and describe their views (or drop the objects from the library)")
+    check_training_classes(dm.train_set.labels, dm.class_names, view_set, str(entry.path))
     colornet_key = None
     if dm.colornet is not None:
         from ..color.network import params_key
