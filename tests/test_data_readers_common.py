@@ -13,7 +13,8 @@ from fabricate import make_ocid_tree, make_synthetic_library, make_uwis_tree, ma
 from thor2exp.data import (ClassMap, FrameReader, OCIDReader, SyntheticLibrary, UWISReader, YCBRealReader,
                            build_reader, record_skips)
 from thor2exp.data.frames import FrameDecodeError, normalize_class_name
-from thor2exp.data.imageio import read_depth_m, read_json, read_label_image, read_mask, read_rgb
+from thor2exp.data.imageio import (depth_to_m, label_ids, read_depth_m, read_json, read_label_image, read_mask,
+                                  read_rgb, read_yaml)
 from thor2exp.errors import ConfigError, DatasetError, SkipCounter, UnknownClass
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "dataset"
@@ -167,3 +168,41 @@ def test_docstring_examples():
     for module in (frames, viewsets):
         result = doctest.testmod(module)
         assert result.attempted > 0 and result.failed == 0, module.__name__
+
+
+@pytest.mark.parametrize("units", [1000, 1000.0, 10000, 4000, 1, 5000.0, 1000.5, 999.9, 0.001])
+def test_depth_conversion_equals_the_float64_path_for_every_uint16(units):
+    """depth_to_m takes a float32 division when the scale is a float32 number; it must equal the float64 path
+    float32(float64(d) / units) bit for bit on every possible depth value (and keep the float64 path otherwise)."""
+    d = np.arange(65536, dtype=np.uint16).reshape(256, 256)
+    ref = (d.astype(np.float64) / float(units)).astype(np.float32)
+    got = depth_to_m(d, units)
+    assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), ref.view(np.uint32))
+
+
+def test_label_ids_uint8_histogram_equals_bincount():
+    rng = np.random.default_rng(3)
+    for shape, hi in (((720, 1280), 256), ((48, 64), 7), ((5, 3), 2)):
+        img = rng.integers(0, hi, shape, dtype=np.uint8)
+        img[img == 4] = 0  # a gap in the ids
+        ref = [int(k) for k in np.unique(img) if k > 0]
+        assert label_ids(img) == ref == label_ids(img.astype(np.int32))
+        assert label_ids(img[:, ::2]) == [int(k) for k in np.unique(img[:, ::2]) if k > 0]  # non-contiguous view
+    assert label_ids(np.zeros((4, 4), np.uint8)) == []
+
+
+def test_read_yaml_libyaml_equals_pure_python(tmp_path):
+    import yaml
+
+    text = ("mug_red:\n  label: 1\n  class: mug_red\n  visible_fraction: 0.25\n  camera_from_object:\n"
+            "  - [-0.79, 0.6, 0.02, -0.06]\n  - [0.0, 0.0, 0.0, 1.0]\n  occlusion: none\n"
+            "bowl: {label: 2, note: 'a: b', flag: true, empty: null, when: 2020-01-01}\n")
+    p = tmp_path / "poses.yaml"
+    p.write_text(text)
+    assert read_yaml(p) == yaml.safe_load(text)
+    p.write_text("mug: {label: 1\nbowl: [")
+    with pytest.raises(FrameDecodeError, match="malformed YAML"):
+        read_yaml(p)
+    p.write_bytes(b"mug: \xff\xfe")
+    with pytest.raises(FrameDecodeError, match="malformed YAML"):
+        read_yaml(p)

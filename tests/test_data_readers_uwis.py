@@ -273,3 +273,38 @@ def test_unknown_frame_id(tmp_path):
     make_uwis_tree(tmp_path, videos=(41,), frames=1, **SMALL)
     with pytest.raises(DatasetError, match="unknown frame id"):
         UWISReader(tmp_path).load("41/999999")
+
+
+def _frame_arrays_equal(a, b) -> bool:
+    return all(x.dtype == y.dtype and np.array_equal(x, y) for x, y in
+               ((a.rgb, b.rgb), (a.depth_m, b.depth_m), (a.labels, b.labels))) and \
+        (a.instances, a.ignored, a.source_names, a.tags, [str(s) for s in a.skipped]) == \
+        (b.instances, b.ignored, b.source_names, b.tags, [str(s) for s in b.skipped])
+
+
+def test_threaded_decode_gives_the_same_frames(tmp_path):
+    make_uwis_tree(tmp_path, videos=(41, 167), frames=3, **SMALL)
+    one, two = UWISReader(tmp_path, decode_threads=1), UWISReader(tmp_path)
+    assert two.decode_threads == 2
+    for fid in one.frame_ids():
+        a, b = one.load(fid), two.load(fid)
+        assert _frame_arrays_equal(a, b)
+        assert b.labels.dtype == np.int32 and b.depth_m.dtype == np.float32 and b.rgb.flags.c_contiguous
+    with pytest.raises(ConfigError, match="decode_threads"):
+        UWISReader(tmp_path, decode_threads=0)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_errors_keep_the_serial_order_with_threads(tmp_path, threads):
+    """With the colour PNG on its own thread, a frame whose colour AND depth files are corrupt still names the
+    colour file (the first one read in order), and a corrupt depth file alone names the depth file."""
+    make_uwis_tree(tmp_path, videos=(41,), frames=2, **SMALL)
+    images = tmp_path / "41" / "images"
+    corrupt(images / "000001_depth.png")
+    r = UWISReader(tmp_path, decode_threads=threads)
+    with pytest.raises(FrameDecodeError, match="000001_depth.png"):
+        r.load("41/000001")
+    corrupt(images / "000001_rgb.png")
+    with pytest.raises(FrameDecodeError, match="000001_rgb.png"):
+        r.load("41/000001")
+    assert [f.frame_id for f in r] == ["41/000000"]

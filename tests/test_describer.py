@@ -106,7 +106,7 @@ def palette(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def describer(palette):
-    with FrameDescriber(DescribeParams(), palette, workers=2) as d:
+    with FrameDescriber(DescribeParams(), palette, workers=2, policy="pool") as d:
         yield d
 
 
@@ -119,9 +119,10 @@ def test_pool_equals_describe_frame(describer, palette):
 
 
 def test_pool_equals_describe_frame_compat():
-    with FrameDescriber(COMPAT, None, workers=2) as d:
+    with FrameDescriber(COMPAT, None, workers=2, policy="pool") as d:
         for _, rgb, depth, labels in FRAMES:
             _same(d(rgb, depth, labels, K), describe_frame(rgb, depth, labels, K, COMPAT))
+        assert d.mode_counts == {"pool": len(FRAMES), "local": 0}
 
 
 def test_pool_typed_skips_and_ids(describer, palette):
@@ -148,7 +149,8 @@ def test_single_worker_is_describe_frame(palette):
         d(rgb, depth, labels, K)
 
 
-@pytest.mark.parametrize("kwargs", [{"workers": 0}, {"workers": True}, {"start_method": "threads"}])
+@pytest.mark.parametrize("kwargs", [{"workers": 0}, {"workers": True}, {"start_method": "threads"},
+                                    {"policy": "fastest"}])
 def test_describer_arguments(kwargs):
     with pytest.raises(FrameInputError):
         FrameDescriber(DescribeParams(), **kwargs)
@@ -158,7 +160,7 @@ def test_describer_arguments(kwargs):
 
 def test_dead_worker_is_reported_and_replaced():
     rgb, depth, labels = FRAMES[0][1:]
-    with FrameDescriber(DescribeParams(), None, workers=2) as d:
+    with FrameDescriber(DescribeParams(), None, workers=2, policy="pool") as d:
         ref = d(rgb, depth, labels, K)
         for pid in list(d._pool._processes):
             os.kill(pid, signal.SIGKILL)
@@ -166,3 +168,37 @@ def test_dead_worker_is_reported_and_replaced():
         with pytest.raises(DescriberError, match="died"):
             d(rgb, depth, labels, K)
         _same(d(rgb, depth, labels, K), ref)  # a fresh pool
+
+
+def test_auto_policy_measures_both_ways_and_keeps_results(palette):
+    """policy="auto": the first frames alternate between the pool and the calling process, a frame with one object
+    stays local, later frames go the way measured faster (with a probe of the other way every 16th frame); every
+    result equals describe_frame whichever way it went."""
+    rgb, depth, labels = FRAMES[0][1:]
+    ref = describe_frame(rgb, depth, labels, K, DescribeParams(), palette)
+    with FrameDescriber(DescribeParams(), palette, workers=2) as d:
+        assert d.policy == "auto"
+        for i in range(4):
+            _same(d(rgb, depth, labels, K), ref)
+        assert d.mode_counts == {"pool": 2, "local": 2}  # exploration: two frames each way
+        one = d(rgb, depth, labels, K, instance_ids=[2])
+        assert d.mode_counts == {"pool": 2, "local": 3}  # one object: nothing to share
+        _same(one, describe_frame(rgb, depth, labels, K, DescribeParams(), palette, instance_ids=[2]))
+        for i in range(12):
+            _same(d(rgb, depth, labels, K), ref)
+        counts = d.mode_counts
+        assert sum(counts.values()) == 17 and min(counts.values()) >= 3  # the probe: both ways keep being measured
+
+
+def test_mode_policy_follows_the_measurements():
+    from thor2exp.describer import _ModePolicy
+
+    p = _ModePolicy("auto", probe_every=1000)
+    for _ in range(3):  # pool: 10 ms fixed + 1 us per pixel; local: 2 us per pixel
+        for work in (5_000, 40_000):
+            p.record("pool", work, 0.010 + 1e-6 * work)
+            p.record("local", work, 2e-6 * work)
+    assert p.choose(3_000, 4) == "local"     # small frame: the pool's overhead dominates
+    assert p.choose(60_000, 4) == "pool"     # large frame: sharing wins
+    assert p.choose(60_000, 1) == "local"    # one object
+    assert _ModePolicy("pool").choose(10, 5) == "pool" and _ModePolicy("local").choose(10 ** 6, 5) == "local"

@@ -14,3 +14,4 @@ intrinsics: null
 depth_units_per_m: null
 require_all: false
 strict: false
+decode_threads: 2

@@ -13,3 +13,4 @@ intrinsics: null           # null = the UW-IS camera (1280 x 720, fx 920.46, ...
 depth_units_per_m: null    # null = 1000 (depth PNGs in millimetres)
 require_all: false         # true: every selected video must be present
 strict: false              # true: corrupt frames / empty masks / unknown classes raise instead of being counted
+decode_threads: 2          # 2: the colour PNG decodes on a second thread during the rest of the frame; 1: one thread

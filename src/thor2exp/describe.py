@@ -341,9 +341,17 @@ def describe_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, int
     :class:`FrameResult`: ``objects`` in id order, ``skipped`` = [(id, ObjectSkip)] (EmptyMask, NoValidDepth,
     TooFewPoints, DegenerateGeometry, RasterOverflow, ExtentOverflow, EmptyDiagram, DegenerateFlow).
     """
-    rgb, depth_m, labels, boxes, ids = frame_plan(rgb, depth_m, labels, intrinsics, instance_ids)
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise FrameInputError(f"threads={threads!r} must be an integer >= 1")
+    rgb, depth_m, labels, boxes, ids = frame_plan(rgb, depth_m, labels, intrinsics, instance_ids)
+    return describe_planned(rgb, depth_m, labels, intrinsics, boxes, ids, params, palette, threads)
+
+
+def describe_planned(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
+                     boxes: dict[int, tuple[int, int, int, int]], ids: Sequence[int],
+                     params: DescribeParams = DescribeParams(), palette: Any = None, threads: int = 1
+                     ) -> FrameResult:
+    """:func:`describe_frame` after its :func:`frame_plan` (checked arrays, boxes, ids): the per-object part."""
 
     def one(k: int) -> ObjectDescriptor | ObjectSkip:
         if k not in boxes:

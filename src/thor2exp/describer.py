@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 import weakref
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -35,8 +36,8 @@ from typing import Any, Iterable
 import numpy as np
 
 from .camera import Intrinsics
-from .describe import (DescribeParams, FrameResult, ObjectDescriptor, describe_frame, describe_window, frame_plan,
-                       frame_result, largest_first, missing_instance)
+from .describe import (DescribeParams, FrameResult, ObjectDescriptor, describe_frame, describe_planned,
+                       describe_window, frame_plan, frame_result, largest_first, missing_instance)
 from .errors import ObjectSkip, Thor2Error
 from .geometry import FrameWindow, object_window
 from .geometry._checks import FrameInputError
@@ -69,6 +70,12 @@ def _init_worker(params: DescribeParams, palette: Any, barrier: Any) -> None:
     import cv2
 
     cv2.setNumThreads(1)
+    if params.facts.knn_backend == "open3d":
+        # Open3D's KNN runs on every core unless told otherwise (it does not read OMP_NUM_THREADS): two workers
+        # would each spread their KNN over both cores and slow each other down.
+        import open3d as o3d
+
+        o3d.utility.set_max_threads(1)
     _WORKER["params"] = params
     _WORKER["palette"] = palette
     _WORKER["barrier"] = barrier
@@ -93,6 +100,70 @@ def _describe_task(window: FrameWindow, instance_id: int, intrinsics: Intrinsics
 
 
 # -- main side -----------------------------------------------------------------------------------------------------
+POLICIES = ("auto", "pool", "local")
+
+
+class _Fit:
+    """Exponentially weighted least squares of a frame's wall time on its work (pixels of the objects' boxes)."""
+
+    def __init__(self, decay: float = 0.85):
+        self.decay = decay
+        self.count = 0
+        self.w = self.x = self.y = self.xx = self.xy = 0.0
+
+    def add(self, x: float, y: float) -> None:
+        d = self.decay
+        self.count += 1
+        self.w, self.x, self.y = d * self.w + 1.0, d * self.x + x, d * self.y + y
+        self.xx, self.xy = d * self.xx + x * x, d * self.xy + x * y
+
+    def predict(self, x: float) -> float:
+        mx, my = self.x / self.w, self.y / self.w
+        var = self.xx / self.w - mx * mx
+        if self.count >= 4 and var > 0.01 * mx * mx:
+            b = max((self.xy / self.w - mx * my) / var, 0.0)
+            return max(my + b * (x - mx), 0.0)
+        return my * x / mx if mx > 0 else my  # few or alike frames: time proportional to the work
+
+
+class _ModePolicy:
+    """Which way to describe a frame: on the worker pool or in the calling process.
+
+    ``"pool"`` / ``"local"`` always; ``"auto"`` measures. Frames with fewer than two objects to describe stay in the
+    calling process (nothing to share). Otherwise each mode's wall time per frame is fitted against the frame's work
+    (the pixels of its objects' bounding boxes, known before any object is described): the first frames alternate
+    between the modes until each has two, then every frame takes the mode predicted faster for its work, and every
+    ``probe_every``-th frame the other one, so the choice follows a machine whose load changes. Both modes give the
+    same results bit for bit, so the choice changes the speed only.
+    """
+
+    def __init__(self, policy: str, probe_every: int = 16):
+        self.policy = policy
+        self.probe_every = probe_every
+        self.fits = {"pool": _Fit(), "local": _Fit()}
+        self.frames = 0
+        self.used = {"pool": 0, "local": 0}
+
+    def choose(self, work: int, n_objects: int) -> str:
+        if self.policy != "auto":
+            return self.policy
+        if n_objects < 2:
+            return "local"
+        self.frames += 1
+        pool, local = self.fits["pool"], self.fits["local"]
+        if pool.count < 2 or local.count < 2:
+            return "pool" if pool.count <= local.count else "local"
+        best = "pool" if pool.predict(work) < local.predict(work) else "local"
+        if self.frames % self.probe_every == 0:
+            return "local" if best == "pool" else "pool"
+        return best
+
+    def record(self, mode: str, work: int, seconds: float) -> None:
+        self.used[mode] += 1
+        if self.policy == "auto":
+            self.fits[mode].add(float(work), seconds)
+
+
 def _shutdown(pool: ProcessPoolExecutor) -> None:
     pool.shutdown(wait=True, cancel_futures=True)
 
@@ -120,23 +191,38 @@ class FrameDescriber:
         workers than cores only adds overhead; the objects of one frame are the unit of parallelism.
     start_method:
         ``"spawn"`` (default), ``"forkserver"`` or ``"fork"`` (faster start; unsafe after threads were started).
+    policy:
+        With ``workers > 1``: ``"auto"`` (default) describes each frame on the pool or in the calling process,
+        whichever its measurements predict faster for the frame's size (see below); ``"pool"`` always uses the
+        pool, ``"local"`` never (the pool idles). Results are the same whichever way a frame goes.
+
+    The pool wins when a frame has enough work to share and a core is free for each worker; it loses on small
+    frames (sending the windows and collecting the results costs more than half the frame) and on a machine
+    whose cores are busy with other work, where two workers only queue behind it. ``"auto"`` fits each mode's
+    wall time against the frame's work (the pixels of its objects' bounding boxes), probes the other mode every
+    16th frame, and keeps frames with one object in the calling process. :attr:`mode_counts` tells how many frames
+    went each way.
 
     Use it as a context manager or call :meth:`close`; a describer that is garbage-collected shuts its pool
     down too. Scripts that use ``workers > 1`` with ``spawn`` need the ``if __name__ == "__main__":`` guard.
     """
 
     def __init__(self, params: DescribeParams = DescribeParams(), palette: Any = None, *, workers: int = 1,
-                 start_method: str = "spawn"):
+                 start_method: str = "spawn", policy: str = "auto"):
         if not isinstance(params, DescribeParams):
             raise FrameInputError(f"params must be a DescribeParams, got {type(params).__name__}")
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise FrameInputError(f"workers={workers!r} must be an integer >= 1")
         if start_method not in START_METHODS:
             raise FrameInputError(f"start_method={start_method!r} must be one of {list(START_METHODS)}")
+        if policy not in POLICIES:
+            raise FrameInputError(f"policy={policy!r} must be one of {list(POLICIES)}")
         self.params = params
         self.palette = palette
         self.workers = workers
         self.start_method = start_method
+        self.policy = policy
+        self._policy = _ModePolicy(policy if workers > 1 else "local")
         self._pool: ProcessPoolExecutor | None = None
         self._finalizer: weakref.finalize | None = None
         self._closed = False
@@ -191,7 +277,24 @@ class FrameDescriber:
             raise DescriberError("this FrameDescriber is closed; create a new one")
         if self.workers == 1:
             return describe_frame(rgb, depth_m, labels, intrinsics, self.params, self.palette, instance_ids)
+        t0 = time.perf_counter()
         rgb, depth_m, labels, boxes, ids = frame_plan(rgb, depth_m, labels, intrinsics, instance_ids)
+        work = sum((b[1] - b[0]) * (b[3] - b[2]) for k, b in boxes.items() if k in set(ids))
+        mode = self._policy.choose(work, sum(k in boxes for k in ids))
+        if mode == "local":
+            res = describe_planned(rgb, depth_m, labels, intrinsics, boxes, ids, self.params, self.palette)
+        else:
+            res = self._describe_on_pool(rgb, depth_m, labels, intrinsics, boxes, ids)
+        self._policy.record(mode, work, time.perf_counter() - t0)
+        return res
+
+    @property
+    def mode_counts(self) -> dict[str, int]:
+        """Frames described so far on the pool (``"pool"``) and in the calling process (``"local"``)."""
+        return dict(self._policy.used)
+
+    def _describe_on_pool(self, rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
+                          boxes: dict[int, tuple[int, int, int, int]], ids: list[int]) -> FrameResult:
         if self._pool is None:
             self._start()
         pool = self._pool

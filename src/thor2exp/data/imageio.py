@@ -23,14 +23,18 @@ import yaml
 from ..errors import DatasetError
 from .frames import FrameDecodeError
 
-__all__ = ["read_image", "read_rgb", "read_depth_m", "read_label_image", "read_mask", "read_yaml", "read_json",
-           "label_ids"]
+__all__ = ["read_image", "read_rgb", "read_depth_m", "depth_to_m", "read_label_image", "read_mask", "read_yaml",
+           "read_json", "label_ids"]
 
 
 def label_ids(labels: np.ndarray) -> list[int]:
     """Sorted distinct values > 0 of a non-negative (H, W) integer label image (a bincount: ~5x faster than
-    ``np.unique`` on 1280 x 720)."""
-    counts = np.bincount(np.asarray(labels).ravel())
+    ``np.unique`` on 1280 x 720; for a uint8 image OpenCV's histogram, which skips the cast to 64-bit indices)."""
+    labels = np.asarray(labels)
+    if labels.dtype == np.uint8 and labels.ndim == 2 and 0 < labels.size < 2 ** 24:  # float32 counts stay exact
+        counts = cv2.calcHist([np.ascontiguousarray(labels)], [0], None, [256], [0, 256]).ravel()
+    else:
+        counts = np.bincount(labels.ravel())
     return [int(k) for k in np.flatnonzero(counts) if k > 0]
 
 
@@ -73,19 +77,37 @@ def read_depth_m(path: Path, *, units_per_m: float, shape: tuple[int, int] | Non
         raise error(path, f"depth image has dtype {img.dtype} and shape {img.shape}; expected a single-channel "
                           f"uint16 PNG ({units_per_m:g} units per metre, 0 = invalid)")
     _check_shape(path, img.shape, shape, error)
-    return (img.astype(np.float64) / float(units_per_m)).astype(np.float32)
+    return depth_to_m(img, units_per_m)
+
+
+def depth_to_m(img: np.ndarray, units_per_m: float) -> np.ndarray:
+    """uint16 depth units -> float32 metres, ``float32(float64(d) / units_per_m)`` exactly (0 stays 0).
+
+    When ``units_per_m`` is a float32 number (1000, 10000, 4000, ...) this is the float32 division
+    ``float32(d) / float32(units_per_m)``, 4x cheaper and equal bit for bit: d (< 2^24) and the scale are exact in
+    float32, IEEE division is correctly rounded, and rounding the float64 quotient to float32 rounds it only once
+    more (53 >= 2 * 24 + 2 bits, so the double rounding is innocuous). ``tests/test_data_readers_common.py`` checks
+    every uint16 value.
+    """
+    scale = float(units_per_m)
+    if float(np.float32(scale)) == scale:
+        out = img.astype(np.float32)
+        out /= np.float32(scale)
+        return out
+    return (img.astype(np.float64) / scale).astype(np.float32)
 
 
 def read_label_image(path: Path, *, dtypes: tuple[type, ...] = (np.uint8,), shape: tuple[int, int] | None = None,
-                     error: type[DatasetError] = FrameDecodeError) -> np.ndarray:
-    """Single-channel label PNG of one of ``dtypes`` -> (H, W) int32 (values unchanged)."""
+                     error: type[DatasetError] = FrameDecodeError, as_int32: bool = True) -> np.ndarray:
+    """Single-channel label PNG of one of ``dtypes`` -> (H, W) int32 (values unchanged; ``as_int32=False``: the
+    file's own dtype, for callers that convert later)."""
     img = read_image(path, error)
     if img.ndim != 2 or img.dtype not in tuple(np.dtype(d) for d in dtypes):
         want = " or ".join(np.dtype(d).name for d in dtypes)
         raise error(path, f"label image has dtype {img.dtype} and shape {img.shape}; expected a single-channel "
                           f"{want} PNG (0 = background, k > 0 = instance id)")
     _check_shape(path, img.shape, shape, error)
-    return img.astype(np.int32)
+    return img.astype(np.int32) if as_int32 else img
 
 
 def read_mask(path: Path, *, shape: tuple[int, int] | None = None,
@@ -102,14 +124,21 @@ def read_mask(path: Path, *, shape: tuple[int, int] | None = None,
     return img > 0
 
 
+#: libyaml's safe loader when PyYAML was built with it (~9x faster on a poses.yaml), else the pure-Python one.
+#: Both construct only plain types (the safe schema).
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def read_yaml(path: Path, error: type[DatasetError] = FrameDecodeError) -> Any:
-    """``yaml.safe_load`` of a file; malformed YAML raises ``error`` naming the file and the YAML problem."""
+    """``yaml.safe_load`` of a file (by libyaml's ``CSafeLoader`` where available: same result, ~9x faster);
+    malformed YAML raises ``error`` naming the file and the YAML problem."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "file is missing")
     try:
-        with open(path, "r", encoding="utf-8") as f:
-            return yaml.safe_load(f)
+        with open(path, "rb") as f:
+            text = f.read().decode("utf-8")
+        return yaml.load(text, Loader=_SAFE_LOADER)
     except (yaml.YAMLError, UnicodeDecodeError) as e:
         raise error(path, f"malformed YAML ({str(e).splitlines()[0]}); fix or regenerate the file") from None
 

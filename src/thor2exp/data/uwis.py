@@ -29,6 +29,7 @@ Explicit constructor arguments win over ``dataset.yaml``, which wins over the UW
 from __future__ import annotations
 
 import re
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -164,6 +165,33 @@ def select_videos(environments: Sequence[str] | None = None, lights: Sequence[in
             and (occ is None or c.occlusion in occ) and (cats is None or c.category in cats)]
 
 
+class _Job:
+    """``fn(*args, **kwargs)`` on a fresh daemon thread; :meth:`result` joins it and returns or re-raises.
+
+    A thread per frame (~0.1 ms) rather than a pool kept on the reader: readers are pickled into and forked into
+    worker processes, where a pool's threads would not exist.
+    """
+
+    def __init__(self, fn: Any, *args: Any, **kwargs: Any):
+        self._out: Any = None
+        self._err: BaseException | None = None
+
+        def run() -> None:
+            try:
+                self._out = fn(*args, **kwargs)
+            except BaseException as e:  # re-raised in the caller's thread by result()
+                self._err = e
+
+        self._thread = threading.Thread(target=run, daemon=True, name="thor2exp-decode")
+        self._thread.start()
+
+    def result(self) -> Any:
+        self._thread.join()
+        if self._err is not None:
+            raise self._err
+        return self._out
+
+
 _DATASET_YAML_KEYS = ("format", "version", "classes", "ignored_classes", "intrinsics", "depth_units_per_m",
                       "generator", "videos")
 _SUFFIXES = ("rgb.png", "depth.png", "labels.png", "poses.yaml")
@@ -192,6 +220,10 @@ class UWISReader(FrameReader):
         :attr:`missing_videos`).
     strict:
         Raise on corrupt frames, empty masks and unknown classes instead of counting them.
+    decode_threads:
+        2 (default): :meth:`load` decodes the colour PNG on a second thread while the calling thread decodes depth,
+        labels and poses (OpenCV releases the GIL; the frame is the same). 1: everything in the calling thread
+        (when the reading already runs beside other work on every core).
 
     Folders under ``root`` that are not ids of the table (other videos, ``temp``, ...) are not read; they are
     listed in :attr:`unlisted`.
@@ -204,7 +236,12 @@ class UWISReader(FrameReader):
                  categories: Sequence[str] | None = None, videos: Sequence[int] | None = None,
                  classes: Sequence[str] | None = None, aliases: Mapping[str, str] | None = None,
                  ignored: Sequence[str] | None = None, intrinsics: Intrinsics | Mapping[str, Any] | None = None,
-                 depth_units_per_m: float | None = None, require_all: bool = False, strict: bool = False):
+                 depth_units_per_m: float | None = None, require_all: bool = False, strict: bool = False,
+                 decode_threads: int = 2):
+        if isinstance(decode_threads, bool) or not isinstance(decode_threads, int) or decode_threads < 1:
+            raise ConfigError(f"decode_threads={decode_threads!r} must be an integer >= 1 (1 = decode in the "
+                              f"calling thread, 2 = the colour PNG on a second thread)")
+        self.decode_threads = decode_threads
         self._selected = select_videos(environments, lights, occlusions, categories)
         if videos is not None:
             if isinstance(videos, (int, str)):
@@ -387,12 +424,23 @@ class UWISReader(FrameReader):
     def _load(self, frame_id: str) -> Frame:
         rgb_p, depth_p, labels_p, poses_p = self._files[frame_id]
         shape = (self.intrinsics.height, self.intrinsics.width)
-        rgb = read_rgb(rgb_p, shape=shape)
-        depth = read_depth_m(depth_p, units_per_m=self.depth_units_per_m, shape=shape)
-        labels = read_label_image(labels_p, dtypes=(np.uint8,), shape=shape)
-        names = self._read_poses(poses_p)
+        # The colour PNG (the costliest decode) on a helper thread while this one decodes depth, labels and poses:
+        # OpenCV releases the GIL while it decodes. Errors are raised in the serial order (colour first).
+        rgb_job = _Job(read_rgb, rgb_p, shape=shape) if self.decode_threads > 1 else None
+        try:
+            rgb = read_rgb(rgb_p, shape=shape) if rgb_job is None else None
+            depth = read_depth_m(depth_p, units_per_m=self.depth_units_per_m, shape=shape)
+            labels8 = read_label_image(labels_p, dtypes=(np.uint8,), shape=shape, as_int32=False)
+            names = self._read_poses(poses_p)
+        except DatasetError:
+            if rgb_job is not None:
+                rgb_job.result()  # a corrupt colour image is reported first, as when read in order
+            raise
+        if rgb_job is not None:
+            rgb = rgb_job.result()
+        present = set(label_ids(labels8))
+        labels = labels8.astype(np.int32)
         cond = self._conditions[frame_id]
-        present = set(label_ids(labels))
         instances: dict[int, str] = {}
         ignored: dict[int, str] = {}
         skipped: list[ObjectSkip] = []

@@ -385,18 +385,24 @@ def _face_curvature(pts: np.ndarray, radius: float, compat: bool) -> np.ndarray:
 
     n = len(pts)
     pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray")  # i < j, |pi - pj| <= r (scipy KDTree ball)
-    owner = np.concatenate([np.arange(n), pairs[:, 0], pairs[:, 1]])
-    other = np.concatenate([np.arange(n), pairs[:, 1], pairs[:, 0]])
-    order = np.lexsort((other, owner))  # each neighbourhood in ascending index order, as the ball query
-    owner, other = owner[order], other[order]
+    # Each neighbourhood is summed in ascending index order (as the ball query lists it). ``bincount`` adds its
+    # weights in array order, so it suffices that every point's entries appear in ascending order of the other
+    # point; entries of different points may interleave. With the pairs sorted by (i, j): the (owner j, other i)
+    # entries list, for each j, its smaller neighbours ascending; then the point itself; then the (owner i,
+    # other j) entries its larger neighbours ascending. One sort of the n * i + j keys instead of a lexsort of
+    # both directions (~5x faster, the same sums bit for bit).
+    key = np.sort(pairs[:, 0].astype(np.int64) * n + pairs[:, 1])
+    lo, hi = np.divmod(key, n)
+    ar = np.arange(n, dtype=np.int64)
+    owner = np.concatenate([hi, ar, lo])
+    other = np.concatenate([lo, ar, hi])
     lens = np.bincount(owner, minlength=n)
-    q = pts[other]
-    mean = np.stack([np.bincount(owner, q[:, i], n) for i in range(3)], axis=1) / lens[:, None]
-    d = q - mean[owner]
+    cols = [np.ascontiguousarray(pts[:, i])[other] for i in range(3)]
+    d = [c - (np.bincount(owner, c, n) / lens)[owner] for c in cols]
     cov = np.zeros((n, 3, 3))
     for i in range(3):
         for j in range(i, 3):
-            s = np.bincount(owner, d[:, i] * d[:, j], n)
+            s = np.bincount(owner, d[i] * d[j], n)
             cov[:, i, j] = s
             cov[:, j, i] = s
     with np.errstate(invalid="ignore", divide="ignore"):
