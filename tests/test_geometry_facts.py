@@ -332,3 +332,23 @@ def test_lazy_face_labels_give_the_same_decision(rng):
     assert seen_lazy > 0 and seen_flow > 0
     with pytest.raises(ConfigError, match="face_labels"):
         FactsParams(face_labels="sometimes")
+
+
+def test_face_curvature_equals_the_reference_bit_for_bit(rng):
+    """The flow rule's curvature (one sort of the pair keys instead of a lexsort of both directions) gives the
+    same values bit for bit as the original code, on curved / noisy / grid-like faces, in any point order."""
+    from facts_reference import face_curvature_reference
+
+    from thor2exp.geometry.facts import _face_curvature
+
+    u, v = rng.uniform(0, 0.4, (2, 900))
+    faces = [np.c_[u, v, 0.2 * np.sin(6 * u) * v + rng.normal(0, 1e-3, 900)],
+             np.round(np.c_[u, v, 0.05 * u], 2) + rng.normal(0, 1e-4, (900, 3)),   # near-grid, many equal distances
+             np.c_[rng.uniform(0, 0.1, (40, 2)), np.zeros(40)],                      # small and flat
+             np.zeros((3, 3)), np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])]         # coincident / isolated points
+    for pts in faces:
+        for order in (np.arange(len(pts)), rng.permutation(len(pts))):
+            for compat in (True, False):
+                got = _face_curvature(pts[order], 0.05, compat)
+                ref = face_curvature_reference(pts[order], 0.05, compat)
+                assert np.array_equal(got, ref, equal_nan=True)

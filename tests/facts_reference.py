@@ -1,0 +1,40 @@
+"""Literal copy of the flow rule's curvature statistic before its speed work (the reference of the bit-identity test
+in test_geometry_facts.py). Only the arithmetic that feeds the output is kept, in its original order; do not
+"improve" it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def face_curvature_reference(pts: np.ndarray, radius: float, compat: bool) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    n = len(pts)
+    pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray")
+    owner = np.concatenate([np.arange(n), pairs[:, 0], pairs[:, 1]])
+    other = np.concatenate([np.arange(n), pairs[:, 1], pairs[:, 0]])
+    order = np.lexsort((other, owner))
+    owner, other = owner[order], other[order]
+    lens = np.bincount(owner, minlength=n)
+    q = pts[other]
+    mean = np.stack([np.bincount(owner, q[:, i], n) for i in range(3)], axis=1) / lens[:, None]
+    d = q - mean[owner]
+    cov = np.zeros((n, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            s = np.bincount(owner, d[:, i] * d[:, j], n)
+            cov[:, i, j] = s
+            cov[:, j, i] = s
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cov = cov / (lens - 1)[:, None, None]
+    cov = np.nan_to_num(cov, nan=0.0, posinf=0.0, neginf=0.0)
+    if compat:
+        ev = np.linalg.eig(cov)[0].real
+        third = ev[:, 2]
+    else:
+        ev = np.linalg.eigvalsh(cov)
+        third = ev[:, 0]
+    total = ev.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total != 0, third / np.where(total != 0, total, 1.0), 0.0)
