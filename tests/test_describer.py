@@ -13,7 +13,7 @@ from thor2exp.camera import Intrinsics
 from thor2exp.config import build_params
 from thor2exp.describe import DescribeParams, describe_frame
 from thor2exp.describer import DescriberError, FrameDescriber
-from thor2exp.errors import EmptyMask, NoValidDepth
+from thor2exp.errors import DatasetError, EmptyMask, NoValidDepth
 from thor2exp.geometry import FrameWindow, instance_boxes, object_cloud, object_window, window_cloud
 from thor2exp.geometry._checks import FrameInputError
 from thor2exp.geometry.testing import demo_frame
@@ -202,3 +202,60 @@ def test_mode_policy_follows_the_measurements():
     assert p.choose(60_000, 4) == "pool"     # large frame: sharing wins
     assert p.choose(60_000, 1) == "local"    # one object
     assert _ModePolicy("pool").choose(10, 5) == "pool" and _ModePolicy("local").choose(10 ** 6, 5) == "local"
+
+
+def _uwis_tree(root):
+    """Demo frames (six boxes / cylinders, 1280 x 720) written in the UW-IS layout; instance 6 is an ignored class."""
+    import yaml
+
+    from fabricate import write_rgb_png, write_u8_png, write_u16_png
+
+    names = ["mug", "bowl", "plate", "padlock", "spoon", "ice_cream"]
+    for vid, seeds in ((41, (0, 1)), (167, (2,))):
+        images = root / str(vid) / "images"
+        for j, seed in enumerate(seeds):
+            rgb, depth, labels, _ = demo_frame(seed, K, noise_m=0.0005)
+            fid = f"{j:06d}"
+            write_rgb_png(images / f"{fid}_rgb.png", rgb)
+            write_u16_png(images / f"{fid}_depth.png", np.round(np.nan_to_num(depth) * 1000))
+            write_u8_png(images / f"{fid}_labels.png", labels)
+            (images / f"{fid}_poses.yaml").write_text(yaml.safe_dump(
+                {n: {"label": k} for k, n in enumerate(names, start=1) if (labels == k).any()}))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_describe_reader_pass_equals_frame_by_frame(tmp_path, workers):
+    """The pipelined dataset pass yields every decodable frame in order with describe_frame's result on its
+    evaluated instances, counts a corrupt frame like reader.frames(), and stops its reading thread when the
+    consumer leaves early."""
+    import threading
+
+    from fabricate import corrupt
+    from thor2exp.data import UWISReader
+    from thor2exp.errors import SkipCounter
+
+    _uwis_tree(tmp_path)
+    corrupt(tmp_path / "41" / "images" / "000001_depth.png")  # 5 evaluated objects: 5 corrupt_input
+    reader = UWISReader(tmp_path)
+    ref_counter = SkipCounter()
+    ref = [(f, describe_frame(f.rgb, f.depth_m, f.labels, f.intrinsics, DescribeParams(), None, sorted(f.instances)))
+           for f in UWISReader(tmp_path).frames(ref_counter)]
+    with FrameDescriber(DescribeParams(), None, workers=workers, policy="pool" if workers > 1 else "auto") as d:
+        got = list(d.describe_reader(reader, read_ahead=1))
+        assert [g.frame.frame_id for g in got] == [f.frame_id for f, _ in ref] == ["41/000000", "167/000000"]
+        assert all(len(g.result.objects) >= 4 for g in got)
+        for g, (f, r) in zip(got, ref):
+            assert np.array_equal(g.frame.labels, f.labels)
+            _same(g.result, r)
+            assert 6 not in [o.instance_id for o in g.result.objects]  # ice_cream (ignored) is not described
+        assert reader.skips.by_reason == ref_counter.by_reason == {"corrupt_input": 5}
+        before = threading.active_count()
+        it = d.describe_reader(reader, frame_ids=reader.frame_ids()[::-1])
+        first = next(it)
+        assert first.frame.frame_id == "167/000000"
+        it.close()  # leaving early joins the reading thread
+        assert threading.active_count() <= before
+        with pytest.raises(FrameInputError, match="read_ahead"):
+            next(d.describe_reader(reader, read_ahead=0))
+    with FrameDescriber(DescribeParams(), None) as d, pytest.raises(DatasetError, match="000001_depth.png"):
+        list(d.describe_reader(UWISReader(tmp_path, strict=True)))

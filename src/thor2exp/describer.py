@@ -31,7 +31,8 @@ import time
 import weakref
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -42,7 +43,11 @@ from .errors import ObjectSkip, Thor2Error
 from .geometry import FrameWindow, object_window
 from .geometry._checks import FrameInputError
 
-__all__ = ["FrameDescriber", "DescriberError"]
+if TYPE_CHECKING:
+    from .data.frames import Frame, FrameReader
+    from .errors import SkipCounter
+
+__all__ = ["FrameDescriber", "DescriberError", "DescribedFrame"]
 
 START_METHODS = ("spawn", "forkserver", "fork")
 
@@ -100,6 +105,71 @@ def _describe_task(window: FrameWindow, instance_id: int, intrinsics: Intrinsics
 
 
 # -- main side -----------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class DescribedFrame:
+    """One frame of a dataset pass (:meth:`FrameDescriber.describe_reader`): the frame as read and its result.
+
+    ``result`` describes the frame's evaluated instances (``frame.instances``), in id order."""
+
+    frame: "Frame"
+    result: FrameResult
+
+
+_DONE = object()
+
+
+class _ReadAhead:
+    """Frames of ``reader`` loaded on a daemon thread, at most ``depth`` ahead of the consumer, in ``frame_ids``
+    order. Corrupt frames are counted by the reader (``load_or_skip``) and not delivered; any other error is
+    re-raised in the consumer at the place of its frame. :meth:`close` stops the thread early."""
+
+    def __init__(self, reader: "FrameReader", frame_ids: Sequence[str], counter: "SkipCounter | None", depth: int):
+        import queue
+
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+
+        def run() -> None:
+            try:
+                for fid in frame_ids:
+                    if self._stop.is_set():
+                        return
+                    frame = reader.load_or_skip(fid, counter)
+                    if frame is not None and not self._put(frame):
+                        return
+            except BaseException as e:  # delivered to the consumer in order
+                self._put(e)
+                return
+            self._put(_DONE)
+
+        self._thread = threading.Thread(target=run, daemon=True, name="thor2exp-read-ahead")
+        self._thread.start()
+
+    def _put(self, item: Any) -> bool:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def __iter__(self) -> Iterator["Frame"]:
+        while True:
+            item = self._queue.get()
+            if item is _DONE:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 POLICIES = ("auto", "pool", "local")
 
 
@@ -287,6 +357,30 @@ class FrameDescriber:
             res = self._describe_on_pool(rgb, depth_m, labels, intrinsics, boxes, ids)
         self._policy.record(mode, work, time.perf_counter() - t0)
         return res
+
+    def describe_reader(self, reader: "FrameReader", frame_ids: Sequence[str] | None = None,
+                        counter: "SkipCounter | None" = None, read_ahead: int = 2) -> Iterator[DescribedFrame]:
+        """A dataset pass: every frame of ``reader`` read and described, the reading of the next frames overlapped
+        with the describing of the current one (a thread reads up to ``read_ahead`` frames ahead; decoding PNGs
+        releases the GIL).
+
+        Yields a :class:`DescribedFrame` per decodable frame, in ``frame_ids`` order (default: all of the reader's),
+        describing the frame's evaluated instances (``frame.instances``; ignored classes are not described). Like
+        :meth:`~thor2exp.data.frames.FrameReader.frames`, corrupt frames and the frames' per-object skips are counted
+        in ``counter`` (default: ``reader.skips``) and a strict reader raises; the skips of the describing step are
+        in each ``result.skipped``. Results are those of ``describe_frame`` on each frame. Leaving the loop early
+        stops the reading thread.
+        """
+        if isinstance(read_ahead, bool) or not isinstance(read_ahead, int) or read_ahead < 1:
+            raise FrameInputError(f"read_ahead={read_ahead!r} must be an integer >= 1")
+        ids = reader.frame_ids() if frame_ids is None else list(frame_ids)
+        ahead = _ReadAhead(reader, ids, counter, read_ahead)
+        try:
+            for frame in ahead:
+                res = self.describe(frame.rgb, frame.depth_m, frame.labels, frame.intrinsics, sorted(frame.instances))
+                yield DescribedFrame(frame, res)
+        finally:
+            ahead.close()
 
     @property
     def mode_counts(self) -> dict[str, int]:
