@@ -18,6 +18,18 @@
 * ``radius``: the exact radius outlier filter (220 @ 5 cm) vs Open3D's ``remove_radius_outlier`` and vs a
   cKDTree ball count on the same voxel-down-sampled objects (masks must be equal).
 
+* ``realistic frames``: cluttered 1280 x 720 scenes rendered by the project's scene generator
+  (``benchmarks/_frames.py``; generated once and cached under ``$THOR2EXP_OUTPUTS/bench_frames``): 36 frames of the
+  procedural objects (every occlusion level and category, both environments) and 72 frames of the real scanned
+  meshes of ``../shared/assets/meshes`` (skipped when absent); ``--quick``: 6 frames of each. Through the public
+  API, per frame: reading (``UWISReader.load``), describing the evaluated instances in one process
+  (``describe_frame``), on a pool of 2 (``FrameDescriber(workers=2, policy="pool")``) and with the default
+  measured policy (``policy="auto"``), and the pipelined dataset pass (``FrameDescriber.describe_reader``: read
+  ahead on a thread while describing) as wall time per frame. Medians and 95th percentiles over the frames (each
+  frame the fastest of its passes: 2 passes, 1 with ``--quick``). Targets (issue 10, 2 quiet cores): read <= 15 ms
+  median, describe <= 25 ms median / <= 60 ms p95, pass <= 35 ms per frame, and the default describer never
+  slower than one process.
+
 Each median is a wall-clock time; ``cpu_ms`` beside it is this process's CPU time, which is the better
 figure when other jobs share the machine. ``python benchmarks/run.py descriptors [--quick]``.
 """
@@ -201,10 +213,113 @@ def run(quick: bool = False) -> list[dict]:
     rows.append(result("radius filter (6 objects): Open3D remove_radius_outlier", t_o3d * 1e3, "ms"))
     rows.append(result("radius filter (6 objects): cKDTree ball counts", t_kd * 1e3, "ms"))
     rows.append(result("radius filter: speed-up over Open3D", t_o3d / t_mine, "x"))
+    rows.extend(realistic_frame_rows(quick, palette))
     rows.append(result("peak RSS", peak_rss_mb(), "MiB"))
     try:
         rows.append(result("load average (1 min) at the end", os.getloadavg()[0], "",
                            target="other jobs on the machine"))
     except OSError:
         pass
+    return rows
+
+
+def _stats(ms: list[float]) -> tuple[float, float]:
+    a = np.asarray(ms, dtype=np.float64)
+    return float(np.median(a)), float(np.percentile(a, 95))
+
+
+def _per_frame(fn, frames, passes: int) -> tuple[list[float], list[float]]:
+    """(wall ms, process-CPU ms) per frame of fn(frame), the fastest of ``passes`` passes."""
+    wall = [np.inf] * len(frames)
+    cpu = [np.inf] * len(frames)
+    for _ in range(passes):
+        for i, f in enumerate(frames):
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn(f)
+            wall[i] = min(wall[i], (time.perf_counter() - t0) * 1e3)
+            cpu[i] = min(cpu[i], (time.process_time() - c0) * 1e3)
+    return wall, cpu
+
+
+def _same_results(a, b) -> bool:
+    return len(a.objects) == len(b.objects) and [k for k, _ in a.skipped] == [k for k, _ in b.skipped] and all(
+        x.instance_id == y.instance_id and np.array_equal(x.images, y.images) and x.view == y.view
+        and (x.embeddings is None and y.embeddings is None or np.array_equal(x.embeddings, y.embeddings))
+        for x, y in zip(a.objects, b.objects))
+
+
+def realistic_frame_rows(quick: bool, palette) -> list[dict]:
+    """Read / describe / pipelined-pass rows on the cached realistic frame sets (module docstring)."""
+    from benchmarks._frames import frame_set
+    from thor2exp.data import UWISReader
+    from thor2exp.describe import DescribeParams, describe_frame
+    from thor2exp.describer import FrameDescriber
+
+    params = DescribeParams()
+    passes = 1 if quick else 2
+    rows: list[dict] = []
+    for kind, label in (("procedural", "procedural objects"), ("meshes", "real scanned meshes")):
+        root = frame_set(kind, quick=quick)
+        if root is None:
+            rows.append(result(f"realistic frames ({label}): skipped, ../shared/assets/meshes absent", 0, ""))
+            continue
+        reader = UWISReader(root)
+        ids = reader.frame_ids()
+        frames = [reader.load(fid) for fid in ids]
+        n_obj = float(np.mean([len(f.instances) for f in frames]))
+        levels = sorted({f.tags["occlusion"] for f in frames})
+        tag = f"{len(frames)} {label} frames"
+
+        wall, cpu = _per_frame(lambda f: reader.load(f.frame_id), frames, passes)
+        med, p95 = _stats(wall)
+        rows.append(result(f"{tag}: read (UWISReader.load)", med, "ms", target="<= 15 ms median", ok=med <= 15,
+                           p95_ms=round(p95, 2), cpu_ms=round(float(np.median(cpu)), 2), occlusion=levels,
+                           objects_per_frame=round(n_obj, 2)))
+        serial = UWISReader(root, decode_threads=1)
+        wall, cpu = _per_frame(lambda f: serial.load(f.frame_id), frames, passes)
+        med, p95 = _stats(wall)
+        rows.append(result(f"{tag}: read, one thread (decode_threads=1)", med, "ms", p95_ms=round(p95, 2),
+                           cpu_ms=round(float(np.median(cpu)), 2)))
+
+        def one(f):
+            return describe_frame(f.rgb, f.depth_m, f.labels, f.intrinsics, params, palette, sorted(f.instances))
+
+        refs = [one(f) for f in frames]
+        wall, cpu = _per_frame(one, frames, passes)
+        one_med, one_p95 = _stats(wall)
+        rows.append(result(f"{tag}: describe, one process (describe_frame)", one_med, "ms",
+                           target="<= 25 ms median, <= 60 ms p95", ok=one_med <= 25 and one_p95 <= 60,
+                           p95_ms=round(one_p95, 2), cpu_ms=round(float(np.median(cpu)), 2),
+                           cpu_p95_ms=round(float(np.percentile(cpu, 95)), 2)))
+        same = True
+        for policy in ("pool", "auto"):
+            with FrameDescriber(params, palette, workers=2, policy=policy) as d:
+                outs = {}
+
+                def pooled(f):
+                    outs[f.frame_id] = d(f.rgb, f.depth_m, f.labels, f.intrinsics, sorted(f.instances))
+
+                wall, cpu = _per_frame(pooled, frames, passes)
+                same &= all(_same_results(outs[f.frame_id], r) for f, r in zip(frames, refs))
+                counts = d.mode_counts
+            med, p95 = _stats(wall)
+            if policy == "pool":
+                pool_med = med
+                rows.append(result(f"{tag}: describe, pool of 2 (FrameDescriber workers=2, policy=pool)", med, "ms",
+                                   p95_ms=round(p95, 2), cpu_ms_main=round(float(np.median(cpu)), 2),
+                                   same_as_describe_frame=bool(same)))
+            else:
+                best = min(one_med, pool_med)
+                rows.append(result(f"{tag}: describe, FrameDescriber workers=2 (default policy=auto)", med, "ms",
+                                   target="<= 1.1 x min(one process, pool)", ok=med <= 1.1 * best and same,
+                                   p95_ms=round(p95, 2), frames_pool=counts["pool"], frames_local=counts["local"],
+                                   same_as_describe_frame=bool(same)))
+        for workers in (2, 1):
+            with FrameDescriber(params, palette, workers=workers) as d:
+                t0 = time.perf_counter()
+                n = sum(1 for _ in d.describe_reader(UWISReader(root)))
+                per = (time.perf_counter() - t0) * 1e3 / max(n, 1)
+            rows.append(result(f"{tag}: dataset pass, read + describe pipelined (describe_reader, workers={workers})",
+                               per, "ms/frame", target="<= 35 ms per frame" if workers == 2 else None,
+                               ok=per <= 35 if workers == 2 else None, frames=n))
     return rows

@@ -352,3 +352,25 @@ def test_face_curvature_equals_the_reference_bit_for_bit(rng):
                 got = _face_curvature(pts[order], 0.05, compat)
                 ref = face_curvature_reference(pts[order], 0.05, compat)
                 assert np.array_equal(got, ref, equal_nan=True)
+
+
+def test_segment_gradient_equals_numpy_per_segment(rng):
+    """The vectorised per-line gradient (for the flow rule's lines) equals np.gradient on each segment bit for bit:
+    uniform and non-uniform spacings, two-point segments, repeated coordinates (zero spacing -> inf / NaN)."""
+    from thor2exp.geometry._fast import segment_diff_last, segment_gradient
+
+    segs = [rng.uniform(0, 1, 7), np.arange(5) * 0.01, np.array([0.3, 0.3]), np.array([0.1, 0.2]),
+            np.round(rng.uniform(0, 0.1, 9), 2), np.array([0.5, 0.5, 0.5]), np.cumsum(rng.uniform(0, 1, 30)),
+            np.array([1.0, 2.0, 2.0, 3.0])]
+    x = np.concatenate(segs)
+    f = rng.normal(size=len(x))
+    starts = np.cumsum([0] + [len(s) for s in segs[:-1]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ref = np.concatenate([np.gradient(f[s:s + len(g)], g) for s, g in zip(starts, segs)])
+        got = segment_gradient(f, x, starts)
+    assert np.array_equal(got, ref, equal_nan=True)
+    assert np.array_equal(got.view(np.uint64)[np.isfinite(ref)], ref.view(np.uint64)[np.isfinite(ref)])
+    ref_d = np.concatenate([np.append(np.diff(g), np.diff(g)[-1]) for g in segs])
+    assert np.array_equal(segment_diff_last(x, starts), ref_d)
+    with pytest.raises(ValueError, match="at least 2"):
+        segment_gradient(np.zeros(3), np.arange(3.0), np.array([0, 2]))
