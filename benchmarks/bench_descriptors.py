@@ -242,8 +242,9 @@ def _per_frame(fn, frames, passes: int) -> tuple[list[float], list[float]]:
 
 
 def _same_results(a, b) -> bool:
+    # views compared by repr: a NaN flow (THOR's compat flow today) never equals itself
     return len(a.objects) == len(b.objects) and [k for k, _ in a.skipped] == [k for k, _ in b.skipped] and all(
-        x.instance_id == y.instance_id and np.array_equal(x.images, y.images) and x.view == y.view
+        x.instance_id == y.instance_id and np.array_equal(x.images, y.images) and repr(x.view) == repr(y.view)
         and (x.embeddings is None and y.embeddings is None or np.array_equal(x.embeddings, y.embeddings))
         for x, y in zip(a.objects, b.objects))
 
