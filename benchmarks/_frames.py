@@ -9,7 +9,8 @@ Two sets, both 1280 x 720 in the UW-IS layout (so ``UWISReader`` reads them as i
   72 frames (quick: 6). Skipped (``None``) when the meshes are absent.
 
 The sets live under ``$THOR2EXP_OUTPUTS/bench_frames`` (default ``<repo>/outputs/bench_frames``). The scene
-generator resumes: a rerun with the same parameters renders nothing and only checks that every frame is there.
+generator resumes: a rerun with the same parameters renders nothing and only checks that every frame is there; a
+set cached by other generator parameters is rendered again. First generation: ~20 s (quick) / ~3 min (full).
 """
 
 from __future__ import annotations
@@ -55,8 +56,14 @@ def frame_set(kind: str, quick: bool = False, workers: int = 1) -> Path | None:
             return None
     else:
         raise ValueError(f"unknown frame set {kind!r}")
+    from thor2exp.errors import ConfigError
+
     root = cache_dir() / f"{kind}{'_quick' if quick else ''}"
-    s = generate_scenes(objects, root, _params(kind, quick), progress=False, workers=workers, overwrite=False)
+    params = _params(kind, quick)
+    try:
+        s = generate_scenes(objects, root, params, progress=False, workers=workers, overwrite=False)
+    except ConfigError:  # cached with other generator parameters / objects: render the set again
+        s = generate_scenes(objects, root, params, progress=False, workers=workers, overwrite=True)
     if s.failed:
         print(f"[bench frames] {kind}: {len(s.failed)} frames missed their occlusion target: {list(s.failed)[:5]}")
     return root
