@@ -38,3 +38,25 @@ def face_curvature_reference(pts: np.ndarray, radius: float, compat: bool) -> np
     total = ev.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(total != 0, third / np.where(total != 0, total, 1.0), 0.0)
+
+
+def line_gradients_reference(pts: np.ndarray, keys: np.ndarray, curv: np.ndarray, u_axis: int, w_axis: int
+                             ) -> np.ndarray:
+    """The flow rule's per-line gradient loop (compat=True: each line in array order), as it was before the
+    vectorised form."""
+    g = np.zeros(len(pts))
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    bounds = np.flatnonzero(np.diff(ks) != 0) + 1
+    for grp in np.split(order, bounds):
+        if len(grp) < 2:
+            continue
+        u, w, c = pts[grp, u_axis], pts[grp, w_axis], curv[grp]
+        du = np.diff(u)
+        du = np.append(du, du[-1])
+        dw = np.diff(w)
+        dw = np.append(dw, dw[-1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            val = np.gradient(c, u) * (du / dw)
+        g[grp] = val
+    return g

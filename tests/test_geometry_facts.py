@@ -374,3 +374,30 @@ def test_segment_gradient_equals_numpy_per_segment(rng):
     assert np.array_equal(segment_diff_last(x, starts), ref_d)
     with pytest.raises(ValueError, match="at least 2"):
         segment_gradient(np.zeros(3), np.arange(3.0), np.array([0, 2]))
+
+
+def test_line_gradients_vectorised_equal_the_loop_bit_for_bit(rng):
+    """compat=True lines go through segment_gradient in one pass; the values equal the per-line np.gradient loop
+    bit for bit (NaN / inf included), on faces with many points per rounded line, single-point lines, equal u
+    or w within a line, and in any point order; the face flows are then equal too."""
+    from facts_reference import face_curvature_reference, line_gradients_reference
+
+    from thor2exp.geometry.facts import _FLOW_AXES, _line_gradients
+
+    u, v = rng.uniform(0, 0.3, (2, 700))
+    faces = [np.c_[0.03 * np.sin(9 * u) + rng.normal(0, 1e-3, 700), u, v],
+             np.c_[np.round(rng.uniform(0, 0.2, (300, 2)), 3), np.zeros(300)],             # equal u / w values
+             np.c_[np.arange(5) * 0.013, np.arange(5) * 0.011, np.arange(5) * 0.017],      # single-point lines
+             np.array([[0.1, 0.2, 0.3], [0.1, 0.2, 0.3]]), np.zeros((1, 3))]
+    for pts in faces:
+        for perm in (np.arange(len(pts)), rng.permutation(len(pts))):
+            p = pts[perm]
+            curv = face_curvature_reference(p, 0.05, True)
+            pr = np.round(p, 2)
+            for face in range(3):
+                (l1, u1), (l2, u2), w = _FLOW_AXES[face]
+                for la, ua in ((l1, u1), (l2, u2)):
+                    got = _line_gradients(p, pr[:, la], curv, ua, w, True)
+                    ref = line_gradients_reference(p, pr[:, la], curv, ua, w)
+                    assert np.array_equal(got, ref, equal_nan=True)
+                    assert np.array_equal(got[np.isfinite(got)].view(np.uint64), ref[np.isfinite(ref)].view(np.uint64))
