@@ -332,3 +332,72 @@ def test_lazy_face_labels_give_the_same_decision(rng):
     assert seen_lazy > 0 and seen_flow > 0
     with pytest.raises(ConfigError, match="face_labels"):
         FactsParams(face_labels="sometimes")
+
+
+def test_face_curvature_equals_the_reference_bit_for_bit(rng):
+    """The flow rule's curvature (one sort of the pair keys instead of a lexsort of both directions) gives the
+    same values bit for bit as the original code, on curved / noisy / grid-like faces, in any point order."""
+    from facts_reference import face_curvature_reference
+
+    from thor2exp.geometry.facts import _face_curvature
+
+    u, v = rng.uniform(0, 0.4, (2, 900))
+    faces = [np.c_[u, v, 0.2 * np.sin(6 * u) * v + rng.normal(0, 1e-3, 900)],
+             np.round(np.c_[u, v, 0.05 * u], 2) + rng.normal(0, 1e-4, (900, 3)),   # near-grid, many equal distances
+             np.c_[rng.uniform(0, 0.1, (40, 2)), np.zeros(40)],                      # small and flat
+             np.zeros((3, 3)), np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])]         # coincident / isolated points
+    for pts in faces:
+        for order in (np.arange(len(pts)), rng.permutation(len(pts))):
+            for compat in (True, False):
+                got = _face_curvature(pts[order], 0.05, compat)
+                ref = face_curvature_reference(pts[order], 0.05, compat)
+                assert np.array_equal(got, ref, equal_nan=True)
+
+
+def test_segment_gradient_equals_numpy_per_segment(rng):
+    """The vectorised per-line gradient (for the flow rule's lines) equals np.gradient on each segment bit for bit:
+    uniform and non-uniform spacings, two-point segments, repeated coordinates (zero spacing -> inf / NaN)."""
+    from thor2exp.geometry._fast import segment_diff_last, segment_gradient
+
+    segs = [rng.uniform(0, 1, 7), np.arange(5) * 0.01, np.array([0.3, 0.3]), np.array([0.1, 0.2]),
+            np.round(rng.uniform(0, 0.1, 9), 2), np.array([0.5, 0.5, 0.5]), np.cumsum(rng.uniform(0, 1, 30)),
+            np.array([1.0, 2.0, 2.0, 3.0])]
+    x = np.concatenate(segs)
+    f = rng.normal(size=len(x))
+    starts = np.cumsum([0] + [len(s) for s in segs[:-1]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ref = np.concatenate([np.gradient(f[s:s + len(g)], g) for s, g in zip(starts, segs)])
+        got = segment_gradient(f, x, starts)
+    assert np.array_equal(got, ref, equal_nan=True)
+    assert np.array_equal(got.view(np.uint64)[np.isfinite(ref)], ref.view(np.uint64)[np.isfinite(ref)])
+    ref_d = np.concatenate([np.append(np.diff(g), np.diff(g)[-1]) for g in segs])
+    assert np.array_equal(segment_diff_last(x, starts), ref_d)
+    with pytest.raises(ValueError, match="at least 2"):
+        segment_gradient(np.zeros(3), np.arange(3.0), np.array([0, 2]))
+
+
+def test_line_gradients_vectorised_equal_the_loop_bit_for_bit(rng):
+    """compat=True lines go through segment_gradient in one pass; the values equal the per-line np.gradient loop
+    bit for bit (NaN / inf included), on faces with many points per rounded line, single-point lines, equal u
+    or w within a line, and in any point order; the face flows are then equal too."""
+    from facts_reference import face_curvature_reference, line_gradients_reference
+
+    from thor2exp.geometry.facts import _FLOW_AXES, _line_gradients
+
+    u, v = rng.uniform(0, 0.3, (2, 700))
+    faces = [np.c_[0.03 * np.sin(9 * u) + rng.normal(0, 1e-3, 700), u, v],
+             np.c_[np.round(rng.uniform(0, 0.2, (300, 2)), 3), np.zeros(300)],             # equal u / w values
+             np.c_[np.arange(5) * 0.013, np.arange(5) * 0.011, np.arange(5) * 0.017],      # single-point lines
+             np.array([[0.1, 0.2, 0.3], [0.1, 0.2, 0.3]]), np.zeros((1, 3))]
+    for pts in faces:
+        for perm in (np.arange(len(pts)), rng.permutation(len(pts))):
+            p = pts[perm]
+            curv = face_curvature_reference(p, 0.05, True)
+            pr = np.round(p, 2)
+            for face in range(3):
+                (l1, u1), (l2, u2), w = _FLOW_AXES[face]
+                for la, ua in ((l1, u1), (l2, u2)):
+                    got = _line_gradients(p, pr[:, la], curv, ua, w, True)
+                    ref = line_gradients_reference(p, pr[:, la], curv, ua, w)
+                    assert np.array_equal(got, ref, equal_nan=True)
+                    assert np.array_equal(got[np.isfinite(got)].view(np.uint64), ref[np.isfinite(ref)].view(np.uint64))
