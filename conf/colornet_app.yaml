@@ -5,10 +5,15 @@
 # Writes run_info.json, summary.json and colornet.png into the run folder.
 defaults:
   - _self_
+  - paths: default
   - colornet: default
   - hydra: default
 
-cache_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/cache/colornet   # artifacts: <cache_dir>/<key>/{network.npz,meta.json}
+cache_dir: ${paths.cache_dir}/colornet   # artifacts: <cache_dir>/<key>/{network.npz,meta.json}
 plot: true              # draw colornet.png (THOR2 Fig. 2 style)
-workers: 1              # k-d tree threads (-1 = all cores); not part of the key
+workers: 1              # k-d tree threads (>= 1, or -1 = all cores); not part of the key
 progress: true          # progress bars for the clustering and the 256^3 membership
+
+hydra:
+  job:
+    name: thor2-colornet   # the run's log file: <run folder>/thor2-colornet.log

@@ -5,18 +5,26 @@
 # Stages write into numbered sub-folders of the run folder; data and the descriptor cache live under data_root and
 # cache_dir and are reused by later runs (every stage resumes).
 defaults:
+  - paths: default
   - hydra: default
   - colornet: default
   - descriptor: default
   - render/objects@render.objects: procedural
   - render@render.views: views
   - render@render.scenes: scenes
+  - dataset@datasets.views: synthetic    # stage 03 reads the rendered view library ...
+  - dataset@datasets.scenes: scenes      # ... and stage 04 the rendered scenes
   - _self_
 
-data_root: ${oc.env:THOR2EXP_OUTPUTS,outputs}/default
-cache_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/cache
-workers: 2
+data_root: ${paths.output_root}/default
+cache_dir: ${paths.cache_dir}
+workers: 2                  # processes of every stage (>= 1, or -1 = all cores)
 progress: true
+datasets:                   # thor2-render writes them here, thor2-prepare reads them
+  views:
+    root: ${data_root}/views
+  scenes:
+    root: ${data_root}/scenes
 contact:
   tile_width: 320
   n_views: 4
@@ -29,3 +37,7 @@ render:
     lights: [1]
     videos_per_condition: 1
     frames_per_video: 1
+
+hydra:
+  job:
+    name: thor2-main       # the run's log file: <run folder>/thor2-main.log

@@ -6,6 +6,7 @@
 # Writes run_info.json, render_summary.json and contact_sheet.png into the run folder. Both jobs resume: a rerun
 # skips finished views / frames.
 defaults:
+  - paths: default
   - hydra: default
   - render/objects: procedural       # -> render.objects (ObjectSetParams); classes = object order
   - render@render.views: views       # -> render.views (ViewSphereParams)
@@ -13,12 +14,16 @@ defaults:
   - _self_
 
 job: both                            # views | scenes | both
-views_root: ${oc.env:THOR2EXP_OUTPUTS,outputs}/data/views
-scenes_root: ${oc.env:THOR2EXP_OUTPUTS,outputs}/data/scenes
-workers: 1                           # processes (views: view chunks; scenes: frames)
+views_root: ${paths.data_dir}/views
+scenes_root: ${paths.data_dir}/scenes
+workers: 1                           # processes (views: view chunks; scenes: frames); >= 1 or -1 = all cores
 progress: true
 overwrite: false                     # scenes: regenerate a scenes_root made with other parameters
 contact:
   tile_width: 320
   n_views: 4
   n_scenes: 4
+
+hydra:
+  job:
+    name: thor2-render     # the run's log file: <run folder>/thor2-render.log

@@ -5,6 +5,7 @@
 #   thor2-train dataset.root=... trainer=ddp                                # Lightning DDP (2 CPU processes, gloo)
 #   thor2-train dataset.root=... logger=wandb model=torch                  # wandb offline; PyTorch defaults
 defaults:
+  - paths: default
   - dataset: synthetic
   - descriptor: default
   - colornet: default
@@ -17,8 +18,8 @@ defaults:
 family: [m1, m2]           # m1 = TOPS, m2 = TOPS2 (needs colornet); a list or one value (multirun: family=m1,m2)
 view_set: [front, side, top]   # spec §5.1 sets; a list or one value
 layers: null               # null = 1..L_max (the library's largest layer count, as the reference); or a list
-library_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/library/seed${seed}   # <family>/<view_set>/L<l>/ per model
-cache_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/cache   # the descriptor cache (thor2-prepare's)
+library_dir: ${paths.output_root}/library/seed${seed}   # <family>/<view_set>/L<l>/ per model
+cache_dir: ${paths.cache_dir}         # the descriptor cache (thor2-prepare's)
 seed: 0                    # training seed: initial weights, dropout, epoch shuffles (lightning.seed_everything)
 split:                     # thor2exp.data.library.SplitParams; the split seed is apart from the training seed
   mode: random             # random = the reference 80/20 stratified split | view_grouped
@@ -40,3 +41,7 @@ prepare: true              # compute missing descriptors first (false: only load
 prepare_workers: 1
 progress: true
 checkpoint_every_n_epochs: 1   # last.ckpt for resuming an interrupted run
+
+hydra:
+  job:
+    name: thor2-train      # the run's log file: <run folder>/thor2-train.log

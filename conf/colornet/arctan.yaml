@@ -1,12 +1,6 @@
 # Ablation of spec A3: the paper's literal hue lens xi + arctan(b*/a*). Otherwise as default.yaml.
-grid_levels: 32            # sRGB levels per channel of the clustering sub-grid (A1; ablate 16 / 64)
-eps: null                  # DBSCAN radius in HyAB units; null = eps_factor x the grid's largest 1-NN spacing (A5)
-eps_factor: 1.1            # A5: keeps each cube's slice of the gamut connected (n=32 -> eps ~ 6.06)
-min_samples: 3             # DBSCAN min_samples incl. the point itself (Kepler-Mapper's default)
-n_cubes: [3, 8]            # intervals of the (chroma, hue) lens (THOR2)
-perc_overlap: [0.10, 0.25] # gains g1, g2 (THOR2)
-xi: 0.39269908169872414    # hue offset = pi/8 (THOR2)
+defaults:
+  - default
+  - _self_
+
 hue_mode: arctan
-redundant: duplicates      # none | duplicates (kmapper remove_duplicate_nodes, A6) | subsets (also strict subsets)
-cyclic_edges: true         # A7: edges between the first and last hue intervals
-extend_rule: core          # A8 border rule for non-grid colours: core (DBSCAN's) | clustered (any clustered colour)

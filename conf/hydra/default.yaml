@@ -1,8 +1,10 @@
-# Run folders cannot collide: a microsecond stamp names each one.
+# Run folders cannot collide: a microsecond stamp names each one; a sweep's jobs get <sweep dir>/<job number>.
+# (hydra.sweep.dir is resolved before any job runs, where the ${hydra:...} resolver is not available yet, so it
+# names the config through the plain interpolation ${hydra.job.config_name}.)
 run:
-  dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/${hydra:job.config_name}/${now:%Y-%m-%d_%H-%M-%S-%f}
+  dir: ${paths.output_root}/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S-%f}
 sweep:
-  dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/${hydra:job.config_name}_multirun/${now:%Y-%m-%d_%H-%M-%S-%f}
-  subdir: ${hydra:job.num}
+  dir: ${paths.output_root}/${hydra.job.config_name}_multirun/${now:%Y-%m-%d_%H-%M-%S-%f}
+  subdir: ${hydra.job.num}
 job:
   chdir: false

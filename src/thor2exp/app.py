@@ -18,18 +18,17 @@ summary says so rather than printing numbers that were not computed.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from .config import to_plain
-from .errors import ConfigError, require_keys
+from .config import build_params, check_bool, check_folder_target, check_workers, to_plain, user_path
+from .errors import ConfigError
 from .runinfo import atomic_write_text, write_run_info
 
-__all__ = ["run_main"]
-
-_KEYS = ("data_root", "cache_dir", "workers", "progress", "colornet", "descriptor", "render", "contact", "hydra")
+__all__ = ["MainAppConfig", "run_main"]
 
 #: Stages of the full THOR2 pipeline that this job does not run yet (reported, never faked).
 PENDING_STAGES = (
@@ -39,52 +38,86 @@ PENDING_STAGES = (
 )
 
 
+@dataclasses.dataclass(frozen=True)
+class MainAppConfig:
+    """``conf/main.yaml``, validated before any stage runs (a misspelt key fails naming itself).
+
+    ``datasets.views`` / ``datasets.scenes`` are the composed ``dataset/`` groups the render stage writes and the
+    prepare stages read; ``workers`` (every stage) follows the shared rule; paths become absolute."""
+
+    data_root: str
+    cache_dir: str
+    datasets: Mapping[str, Any]
+    colornet: Mapping[str, Any]
+    descriptor: Mapping[str, Any]
+    render: Mapping[str, Any]
+    contact: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    workers: int = 2
+    progress: bool = True
+    paths: Mapping[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        for k in ("data_root", "cache_dir"):
+            object.__setattr__(self, k, user_path(getattr(self, k), k))
+            check_folder_target(getattr(self, k), k)
+        object.__setattr__(self, "workers", check_workers(self.workers, "workers"))
+        check_bool(self.progress, "progress")
+        if not isinstance(self.datasets, Mapping) or sorted(self.datasets) != ["scenes", "views"]:
+            raise ConfigError(f"datasets: expected the two dataset configs `views` and `scenes`, got "
+                              f"{sorted(self.datasets) if isinstance(self.datasets, Mapping) else self.datasets!r}")
+
+    def stage_configs(self) -> dict[str, dict[str, Any]]:
+        """The plain config of every stage app, in run order."""
+        common = {"descriptor": self.descriptor, "colornet": self.colornet, "cache_dir": self.cache_dir,
+                  "workers": self.workers, "shard": None, "strict": False, "verify": "checksum",
+                  "assemble_only": False, "progress": self.progress}
+        views, scenes = dict(self.datasets["views"]), dict(self.datasets["scenes"])
+        return {
+            "01_colornet": {"colornet": self.colornet, "cache_dir": str(Path(self.cache_dir) / "colornet"),
+                            "plot": True, "workers": self.workers, "progress": self.progress},
+            "02_render": {"job": "both", "views_root": views.get("root"), "scenes_root": scenes.get("root"),
+                          "workers": self.workers, "progress": self.progress, "overwrite": False,
+                          "contact": self.contact, "render": self.render},
+            "03_prepare_views": dict(common, dataset=views),
+            "04_prepare_scenes": dict(common, dataset=scenes),
+        }
+
+
 def run_main(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     """Run every stage of the default pipeline that exists; return (and write) the summary."""
-    from .color.app import run_colornet
-    from .data.app import run_prepare
-    from .render.app import run_render
+    from .color.app import ColornetAppConfig, run_colornet
+    from .data.app import PrepareAppConfig, run_prepare
+    from .render.app import RenderAppConfig, run_render
 
     t_start = time.perf_counter()
     c = dict(to_plain(cfg) or {})
     c.pop("hydra", None)
-    require_keys(c, _KEYS, "main")
-    for key in ("data_root", "cache_dir"):
-        if c.get(key) in (None, "", "???"):
-            raise ConfigError(f"main.{key}: required, e.g. {key}=outputs/default")
-    workers = c.get("workers", 1)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ConfigError(f"main.workers={workers!r}: must be an integer >= 1")
-    progress = bool(c.get("progress", True))
+    app = build_params(MainAppConfig, c, "main")
+    stages = app.stage_configs()
+    # Validate every stage's config before the first one runs (a typo fails in a second, not after the render).
+    for name, cls, where in (("01_colornet", ColornetAppConfig, "main (colour network)"),
+                             ("02_render", RenderAppConfig, "main (render)"),
+                             ("03_prepare_views", PrepareAppConfig, "main (views)"),
+                             ("04_prepare_scenes", PrepareAppConfig, "main (scenes)")):
+        build_params(cls, stages[name], where)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_run_info(run_dir, c)
 
-    data_root = Path(c["data_root"])
-    cache_dir = Path(c["cache_dir"])
-    views_root, scenes_root = data_root / "views", data_root / "scenes"
+    data_root, cache_dir = Path(app.data_root), Path(app.cache_dir)
     timings: dict[str, float] = {}
 
-    def stage(name: str, fn, sub_cfg: Mapping[str, Any]) -> dict[str, Any]:
+    def stage(name: str, fn) -> dict[str, Any]:
         print(f"\n=== thor2-main: {name} ===", flush=True)
         t0 = time.perf_counter()
-        out = fn(sub_cfg, run_dir / name)
+        out = fn(stages[name], run_dir / name)
         timings[name] = round(time.perf_counter() - t0, 3)
         return out
 
-    colornet = stage("01_colornet", run_colornet, {
-        "colornet": c.get("colornet"), "cache_dir": str(cache_dir / "colornet"), "plot": True,
-        "workers": workers, "progress": progress})
-    render = stage("02_render", run_render, {
-        "job": "both", "views_root": str(views_root), "scenes_root": str(scenes_root), "workers": workers,
-        "progress": progress, "overwrite": False, "contact": c.get("contact") or {}, "render": c.get("render") or {}})
-    common = {"descriptor": c.get("descriptor"), "colornet": c.get("colornet"), "cache_dir": str(cache_dir),
-              "workers": workers, "shard": None, "strict": False, "verify": "checksum", "assemble_only": False,
-              "progress": progress}
-    views = stage("03_prepare_views", run_prepare, dict(common, dataset={
-        "_target_": "thor2exp.data.synthetic.SyntheticLibrary", "root": str(views_root)}))
-    scenes = stage("04_prepare_scenes", run_prepare, dict(common, dataset={
-        "_target_": "thor2exp.data.uwis.UWISReader", "root": str(scenes_root)}))
+    colornet = stage("01_colornet", run_colornet)
+    render = stage("02_render", run_render)
+    views = stage("03_prepare_views", run_prepare)
+    scenes = stage("04_prepare_scenes", run_prepare)
 
     summary = {
         "colornet": {k: colornet.get(k) for k in ("n_regions", "n_edges", "coverage", "artifact")},

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import typing
+from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
 from .errors import ConfigError
@@ -96,3 +97,84 @@ def params_to_dict(params: Any) -> dict[str, Any]:
         return v
 
     return plain(params)
+
+
+# ---- where the configs are --------------------------------------------------------------------------------------
+
+#: The checkout's top-level config folder (present in a source checkout only).
+CHECKOUT_CONF = Path(__file__).resolve().parents[2] / "conf"
+#: The same files in an installed package (``setup.py`` maps ``conf/`` to the package ``thor2exp.conf``).
+PACKAGE_CONF = "pkg://thor2exp.conf"
+
+
+def config_search_path() -> str:
+    """Where Hydra looks for the app configs: the checkout's ``conf/`` if this module runs from a source
+    checkout (editable install or ``PYTHONPATH=src``), else the installed package (``pkg://thor2exp.conf``)."""
+    return str(CHECKOUT_CONF) if (CHECKOUT_CONF / "main.yaml").is_file() else PACKAGE_CONF
+
+
+def config_dir() -> Path:
+    """The config folder on disk, checkout or installed package (config values ``pkg://thor2exp.conf/<file>``
+    name files in it)."""
+    if (CHECKOUT_CONF / "main.yaml").is_file():
+        return CHECKOUT_CONF
+    from importlib import resources
+
+    return Path(str(resources.files("thor2exp.conf")))
+
+
+# ---- rules shared by every app's config ------------------------------------------------------------------------
+
+
+def check_workers(value: Any, where: str) -> int:
+    """The one rule for ``workers`` (processes or threads of a stage): an integer >= 1, or -1 = one per CPU core.
+    Returns the number to use (-1 becomes ``os.cpu_count()``)."""
+    import os
+
+    if isinstance(value, bool) or not isinstance(value, int) or not (value >= 1 or value == -1):
+        raise ConfigError(f"{where}={value!r}: must be an integer >= 1, or -1 for one per CPU core")
+    return (os.cpu_count() or 1) if value == -1 else value
+
+
+def check_bool(value: Any, where: str) -> bool:
+    """A true / false switch; anything else (``"yes"``, 1) fails naming the key."""
+    if not isinstance(value, bool):
+        raise ConfigError(f"{where}={value!r}: must be true or false")
+    return value
+
+
+def user_path(value: Any, where: str, required: bool = True) -> str | None:
+    """The one rule for every path a user types: ``~`` is expanded and a relative path is relative to the folder
+    the command was started from (the working folder; the apps never change it). Returns an absolute path, or
+    ``None`` for an unset optional path. The one exception is spelt out: ``pkg://thor2exp.conf/<file>`` names a
+    file shipped with the configs (:func:`config_dir`)."""
+    import os
+
+    if value is None or value == "":
+        if required:
+            raise ConfigError(f"{where}: required; set it to a folder, e.g. {where.split('.')[-1]}=outputs/x")
+        return None
+    if value == "???":
+        raise ConfigError(f"{where}: no value set (???); give it on the command line, e.g. "
+                          f"{where.split('.', 1)[-1]}=/path")
+    if not isinstance(value, (str, os.PathLike)):
+        raise ConfigError(f"{where}={value!r}: expected a path")
+    value = os.fspath(value)
+    if value.startswith(PACKAGE_CONF + "/"):  # a file shipped with the configs (e.g. a preset's mesh manifest)
+        return str(config_dir() / value[len(PACKAGE_CONF) + 1:])
+    return os.path.abspath(os.path.expanduser(value))
+
+
+def check_folder_target(path: str, where: str) -> None:
+    """A folder the app will write: it may be missing (it is created) but must not be a file, nor lie below one.
+    Checked before any work, so a typo fails in a second rather than after a long computation."""
+    from pathlib import Path
+
+    p = Path(path)
+    for q in (p, *p.parents):
+        if q.exists():
+            if not q.is_dir():
+                what = "is a file" if q == p else f"lies below the file {q}"
+                raise ConfigError(f"{where}={path}: {what}, not a folder; choose a folder (it is created if missing)")
+            return
+

@@ -1,6 +1,7 @@
 # The real scanned meshes beside the checkout (../shared/assets/meshes; absent on a user's machine).
-# `manifest` is resolved against the repository root by the render app.
+# `pkg://thor2exp.conf/<file>` names a file shipped with these configs (the one exception to the rule that a
+# relative path is relative to the folder the command was started from).
 source: manifest
 seed: 0
-manifest: conf/render/manifests/shared_meshes.yaml
+manifest: pkg://thor2exp.conf/render/manifests/shared_meshes.yaml
 include: []

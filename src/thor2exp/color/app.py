@@ -8,17 +8,39 @@ folder.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..config import build_params, to_plain
-from ..errors import ConfigError, require_keys
+from ..config import build_params, check_bool, check_folder_target, check_workers, to_plain, user_path
 from ..runinfo import atomic_write_text, write_run_info
 from .network import ColorNetwork, ColorNetworkParams, Progress, get_or_build, params_key
 
-APP_KEYS = ("colornet", "cache_dir", "plot", "workers", "progress")
+__all__ = ["ColornetAppConfig", "run_colornet"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ColornetAppConfig:
+    """``conf/colornet_app.yaml``, validated (:func:`thor2exp.config.build_params`; a misspelt key fails).
+
+    ``cache_dir`` becomes absolute (relative = to the working folder); ``workers`` follows the shared rule
+    (:func:`thor2exp.config.check_workers`); ``paths`` is the ``paths`` group, kept for the record."""
+
+    cache_dir: str
+    colornet: ColorNetworkParams = dataclasses.field(default_factory=ColorNetworkParams)
+    plot: bool = True
+    workers: int = 1
+    progress: bool = True
+    paths: Mapping[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cache_dir", user_path(self.cache_dir, "cache_dir"))
+        object.__setattr__(self, "workers", check_workers(self.workers, "workers"))
+        for k in ("plot", "progress"):
+            check_bool(getattr(self, k), k)
+        check_folder_target(self.cache_dir, "cache_dir")
 
 
 def _progress_bars() -> tuple[Progress, Any]:
@@ -48,21 +70,15 @@ def run_colornet(cfg: Mapping[str, Any] | Any, run_dir: str | Path) -> dict[str,
     """
     plain = dict(to_plain(cfg))
     plain = {k: v for k, v in plain.items() if k != "hydra"}
-    require_keys(plain, APP_KEYS, "colornet_app")
-    params = build_params(ColorNetworkParams, plain.get("colornet"), "colornet")
-    cache_dir = plain.get("cache_dir")
-    if not cache_dir:
-        raise ConfigError("colornet_app.cache_dir: missing; set the folder of the colour network cache")
-    workers = plain.get("workers", 1)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers == 0 or workers < -1:
-        raise ConfigError(f"colornet_app.workers={workers!r}: must be a positive integer or -1 (all cores)")
+    app = build_params(ColornetAppConfig, plain, "colornet_app")
+    params, cache_dir, workers = app.colornet, app.cache_dir, app.workers
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     key = params_key(params)
     artifact = Path(cache_dir) / key
     cached = (artifact / "meta.json").is_file()
 
-    progress, close = _progress_bars() if plain.get("progress", True) else (None, lambda: None)
+    progress, close = _progress_bars() if app.progress else (None, lambda: None)
     t0 = time.perf_counter()
     try:
         net: ColorNetwork = get_or_build(params, cache_dir, progress=progress, workers=workers)
@@ -71,7 +87,7 @@ def run_colornet(cfg: Mapping[str, Any] | Any, run_dir: str | Path) -> dict[str,
     seconds = time.perf_counter() - t0
     summary = dict(net.summary(), artifact=str(artifact), loaded_from_cache=cached, seconds=seconds)
     write_run_info(run_dir, plain, extra={"colornet_key": key, "colornet_artifact": str(artifact)})
-    if plain.get("plot", True):
+    if app.plot:
         from .plot import draw_network
 
         summary["plot"] = str(draw_network(net, run_dir / "colornet.png"))

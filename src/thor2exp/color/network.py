@@ -569,21 +569,21 @@ class ColorNetwork:
         try:
             meta = json.loads(meta_path.read_text())
         except (OSError, ValueError) as e:
-            raise DatasetError(meta_path, f"unreadable JSON ({e}); delete the folder to rebuild it") from e
+            raise DatasetError(meta_path, f"unreadable JSON ({e}); {REBUILD_HINT}") from e
         if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION or not meta.get("complete"):
-            raise DatasetError(meta_path, f"not a complete {FORMAT} v{FORMAT_VERSION} artifact; delete the folder "
-                                          "to rebuild it")
+            raise DatasetError(meta_path, f"not a complete {FORMAT} v{FORMAT_VERSION} artifact; "
+                                          f"{REBUILD_HINT}")
         try:
             params = _params_from_dict(meta["params"])
         except (KeyError, TypeError, ConfigError) as e:
-            raise DatasetError(meta_path, f"bad 'params' ({e}); delete the folder to rebuild it") from e
+            raise DatasetError(meta_path, f"bad 'params' ({e}); {REBUILD_HINT}") from e
         try:
             with np.load(npz_path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in _ARRAYS}
         except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as e:
-            raise DatasetError(npz_path, f"corrupt or incomplete ({e}); delete the folder to rebuild it") from e
+            raise DatasetError(npz_path, f"corrupt or incomplete ({e}); {REBUILD_HINT}") from e
         if arrays["lut"].shape != (N_SRGB,) or arrays["set_table"].shape[1] != arrays["delta"].shape[0]:
-            raise DatasetError(npz_path, "inconsistent array shapes; delete the folder to rebuild it")
+            raise DatasetError(npz_path, f"inconsistent array shapes; {REBUILD_HINT}")
         return cls(params, arrays, meta)
 
     # ---- properties ------------------------------------------------------------------------------------------
@@ -694,6 +694,10 @@ class ColorNetwork:
                 f"coverage={self.coverage:.4f})")
 
 
+#: What :meth:`ColorNetwork.load` suggests for a broken artifact (``get_or_build`` rebuilds it without asking).
+REBUILD_HINT = "delete the folder to rebuild it (thor2-colornet or get_or_build rebuilds a missing one)"
+
+
 def _params_from_dict(d: dict[str, Any]) -> ColorNetworkParams:
     from ..config import build_params
 
@@ -713,9 +717,9 @@ def get_or_build(params: ColorNetworkParams | None = None, cache_dir: str | os.P
             net = ColorNetwork.load(path)
             if net.key == key and net.params == params:
                 return net
-            warnings.warn(f"{path}: cached colour network has key {net.key}, expected {key}; rebuilding")
-        except DatasetError as e:
-            warnings.warn(f"{e}; rebuilding")
+            warnings.warn(f"{path}: cached colour network has key {net.key}, expected {key}; rebuilding it")
+        except DatasetError as e:  # get_or_build rebuilds it itself: the load hint would contradict that
+            warnings.warn(f"{e.path}: {e.problem.replace('; ' + REBUILD_HINT, '')}; rebuilding it")
     net = ColorNetwork.build(params, progress=progress, workers=workers)
     try:
         net.save(path)

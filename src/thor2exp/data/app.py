@@ -22,28 +22,72 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..config import to_plain
-from ..errors import ConfigError, require_keys
+from ..color.network import ColorNetworkParams
+from ..config import build_params, check_bool, check_folder_target, check_workers, to_plain, user_path
+from ..describe import DescribeParams
+from ..errors import ConfigError
 from ..runinfo import atomic_write_text, write_run_info
 
-__all__ = ["run_prepare", "stage_from_config"]
+__all__ = ["PrepareAppConfig", "run_prepare", "stage_from_config"]
 
 #: skipped objects printed per reason (all of them go into prepare_summary.json)
 SKIP_EXAMPLES = 3
 
-_APP_KEYS = ("dataset", "descriptor", "colornet", "cache_dir", "workers", "shard", "strict", "verify",
-             "assemble_only", "progress", "frames_per_unit", "hydra")
 _SYNTHETIC_TARGETS = ("synthetic", "thor2exp.data.synthetic.SyntheticLibrary")
+_VERIFY = ("checksum", "full", "size", "exists")
 
 
-def stage_from_config(dataset: Mapping[str, Any], descriptor: Mapping[str, Any] | None,
-                      colornet: Mapping[str, Any] | None, cache_dir: str | Path, strict: bool = False,
-                      frames_per_unit: int | None = 64):
+@dataclasses.dataclass(frozen=True)
+class PrepareAppConfig:
+    """``conf/prepare_app.yaml``, validated before any work (a misspelt key fails naming itself).
+
+    ``dataset`` is the composed ``dataset/`` group (its reader checks its own keys); ``dataset.root`` and
+    ``cache_dir`` become absolute (relative = to the working folder); ``colornet: null`` = TOPS only;
+    ``workers`` follows the shared rule (:func:`thor2exp.config.check_workers`)."""
+
+    dataset: Mapping[str, Any]
+    cache_dir: str
+    descriptor: DescribeParams = dataclasses.field(default_factory=DescribeParams)
+    colornet: ColorNetworkParams | None = None
+    workers: int = 1
+    shard: str | None = None
+    strict: bool = False
+    verify: str = "checksum"
+    assemble_only: bool = False
+    progress: bool = True
+    frames_per_unit: int | None = 64
+    paths: Mapping[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.dataset, Mapping) or "_target_" not in self.dataset:
+            raise ConfigError("dataset: missing; pick a dataset config, e.g. dataset=synthetic or "
+                              "dataset=uwis")
+        if isinstance(self.colornet, Mapping):  # build_params leaves `X | None` fields as given
+            object.__setattr__(self, "colornet", build_params(ColorNetworkParams, self.colornet, "colornet"))
+        dataset = dict(self.dataset)
+        dataset["root"] = user_path(dataset.get("root"), "dataset.root")
+        object.__setattr__(self, "dataset", dataset)
+        object.__setattr__(self, "cache_dir", user_path(self.cache_dir, "cache_dir"))
+        check_folder_target(self.cache_dir, "cache_dir")
+        object.__setattr__(self, "workers", check_workers(self.workers, "workers"))
+        for k in ("strict", "assemble_only", "progress"):
+            check_bool(getattr(self, k), k)
+        if self.verify not in _VERIFY:
+            raise ConfigError(f"verify={self.verify!r}: must be one of {list(_VERIFY)}")
+        fpu = self.frames_per_unit
+        if fpu is not None and (isinstance(fpu, bool) or not isinstance(fpu, int) or fpu < 1):
+            raise ConfigError(f"frames_per_unit={fpu!r}: must be an integer >= 1, or null")
+
+
+def stage_from_config(dataset: Mapping[str, Any], descriptor: Mapping[str, Any] | DescribeParams | None,
+                      colornet: Mapping[str, Any] | ColorNetworkParams | None, cache_dir: str | Path,
+                      strict: bool = False, frames_per_unit: int | None = 64):
     """The cache stage for a dataset config: the synthetic view library -> ``SyntheticDescriptorStage``
     (all views, every flip), any frame dataset -> ``FrameDescriptorStage``."""
     from .datamodules import colornet_dir, colornet_params, describe_params
@@ -62,7 +106,8 @@ def stage_from_config(dataset: Mapping[str, Any], descriptor: Mapping[str, Any] 
             raise ConfigError(f"dataset (synthetic): unknown key(s) {extra}; allowed: root, require_complete, "
                               f"check_files")
         return SyntheticDescriptorStage(dataset["root"], describe, net, colornet_dir(cache_dir), strict=strict,
-                                        require_complete=bool(dataset.get("require_complete", True)))
+                                        require_complete=bool(dataset.get("require_complete", True)),
+                                        check_files=bool(dataset.get("check_files", False)))
     return FrameDescriptorStage(dataset, describe, net, colornet_dir(cache_dir), strict=strict,
                                 frames_per_unit=frames_per_unit)
 
@@ -78,20 +123,17 @@ def run_prepare(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     c = dict(to_plain(cfg) or {})
-    require_keys(c, _APP_KEYS, "prepare_app")
+    c.pop("hydra", None)
     for key in ("dataset", "cache_dir"):
         if c.get(key) in (None, "", "???"):
             raise ConfigError(f"prepare_app.{key}: required (e.g. {key}=...)")
+    app = build_params(PrepareAppConfig, c, "prepare_app")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    workers = c.get("workers", 1)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ConfigError(f"prepare_app.workers={workers!r}: must be an integer >= 1")
-    stage = stage_from_config(c["dataset"], c.get("descriptor"), c.get("colornet"), c["cache_dir"],
-                              strict=bool(c.get("strict", False)), frames_per_unit=c.get("frames_per_unit", 64))
-    report = prepare_stage(stage, c["cache_dir"], workers=workers, shard=c.get("shard"),
-                           progress=bool(c.get("progress", True)), verify=str(c.get("verify", "checksum")),
-                           compute=not bool(c.get("assemble_only", False)))
+    stage = stage_from_config(app.dataset, app.descriptor, app.colornet, app.cache_dir, strict=app.strict,
+                              frames_per_unit=app.frames_per_unit)
+    report = prepare_stage(stage, app.cache_dir, workers=app.workers, shard=app.shard, progress=app.progress,
+                           verify=app.verify, compute=not app.assemble_only)
     entries = [{"stage": report.stage, "key": report.key, "path": str(report.path), "complete": report.complete}]
     if getattr(stage, "colornet", None) is not None:
         from ..color.network import params_key
@@ -114,6 +156,7 @@ def run_prepare(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         "complete": report.complete,
         "shard": list(report.shard) if report.shard else None,
         "seconds": round(time.perf_counter() - t0, 3),
+        "run_dir": str(run_dir),
     }
     print(_format_summary(summary), flush=True)
     atomic_write_text(run_dir / "prepare_summary.json", json.dumps(summary, indent=2, sort_keys=True))
@@ -144,5 +187,7 @@ def _format_summary(s: Mapping[str, Any]) -> str:
             rows.append(("", f"  {describe_excluded(x)}"))
     if s.get("skipped_objects"):
         rows.append(("", "every skipped object: skipped_objects in prepare_summary.json"))
+    if s.get("run_dir"):
+        rows.append(("run folder", s["run_dir"]))
     rows.append(("seconds", f"{s['seconds']:.1f}"))
     return "thor2-prepare summary\n" + "\n".join(f"  {k:<12} {v}" for k, v in rows)

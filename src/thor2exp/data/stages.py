@@ -112,7 +112,8 @@ class SyntheticDescriptorStage(_LazyStage):
         :func:`thor2exp.data.datamodules.prepare_synthetic`).
     objects: object names to describe (default all, in class order).
     view_set: the views to describe (default ``all``; the training sets are subsets of it).
-    strict: a corrupt view file raises instead of being counted; require_complete: passed to the library.
+    strict: a corrupt view file raises instead of being counted; require_complete, check_files: passed to the
+    library (:class:`thor2exp.data.synthetic.SyntheticLibrary`).
 
     Unit ``o<class id:03d>_p<polar:03d>``. Metadata arrays: ``class_id`` int16, ``azimuth`` int16,
     ``polar`` int16, ``flip`` int8 (0 identity, 1 flipX, 2 flipY, 3 both; spec §4.1 step 3).
@@ -125,9 +126,10 @@ class SyntheticDescriptorStage(_LazyStage):
 
     def __init__(self, root: str | Path, describe: Any, colornet: Any = None, colornet_dir: str | Path | None = None,
                  objects: Sequence[str] | None = None, view_set: str = "all", strict: bool = False,
-                 require_complete: bool = True):
+                 require_complete: bool = True, check_files: bool = False):
         self.root = str(root)
         self.require_complete = bool(require_complete)
+        self.check_files = bool(check_files)  # a check only: never part of the key
         self.describe = describe
         self.colornet = colornet
         self.colornet_dir = None if colornet_dir is None else str(colornet_dir)
@@ -140,7 +142,8 @@ class SyntheticDescriptorStage(_LazyStage):
         if getattr(self, "_lib", None) is None:
             from .synthetic import SyntheticLibrary
 
-            self._lib = SyntheticLibrary(self.root, require_complete=self.require_complete)
+            self._lib = SyntheticLibrary(self.root, require_complete=self.require_complete,
+                                         check_files=getattr(self, "check_files", False))
         return self._lib
 
     def _objects(self):

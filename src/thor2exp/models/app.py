@@ -40,7 +40,7 @@ class TrainingInterrupted(Thor2Error):
 
 _APP_KEYS = ("dataset", "descriptor", "colornet", "model", "train", "trainer", "logger", "hydra", "family",
              "view_set", "layers", "library_dir", "cache_dir", "seed", "split", "batch_size", "num_workers", "group",
-             "prepare", "prepare_workers", "progress", "checkpoint_every_n_epochs")
+             "prepare", "prepare_workers", "progress", "checkpoint_every_n_epochs", "paths")
 TRAINER_NAMES = ("default", "gpu", "ddp")
 _TRAINER_KEYS = ("name", "accelerator", "devices", "strategy", "num_nodes", "precision", "deterministic",
                  "log_every_n_steps", "limit_train_batches", "limit_val_batches", "check_val_every_n_epoch",

@@ -196,9 +196,11 @@ def _existing_library(path: Path) -> dict | None:
     try:
         doc = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise DatasetError(path, f"unreadable library.json ({e}); delete it or choose another out_root") from None
+        raise DatasetError(path, f"unreadable library.json ({e}); delete it or render into another folder "
+                                 "(thor2-render: views_root=<new folder>)") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise DatasetError(path, f"not a thor2exp view library (format != {FORMAT!r}); choose another out_root")
+        raise DatasetError(path, f"not a thor2exp view library (format != {FORMAT!r}); render into another "
+                                 "folder (thor2-render: views_root=<new folder>)")
     return doc
 
 
@@ -269,7 +271,8 @@ def render_view_library(objects: Sequence[ObjectSpec], out_root: str | Path,
         old_key = (old.get("generator") or {}).get("render_key")
         if old_global != json.loads(json.dumps(glob_block)) or old_key != rkey:
             raise ConfigError(f"{lib_path}: this folder holds a view library rendered with other parameters "
-                              "(camera / angles / depth_scale / lighting); choose a new out_root or delete it")
+                              "(camera / angles / depth_scale / lighting); render into another folder (thor2-render: "
+                              "views_root=<new folder>) or delete this one")
 
     # 1. every object as a validated mesh file + its content key (in this process: clear DatasetErrors)
     entries, tasks_meta = [], []

@@ -17,7 +17,8 @@ class ObjectSetParams:
 
     source : ``"procedural"`` (the embedded set, :func:`procedural_objects`) or ``"manifest"`` (user meshes).
     seed : procedural set seed.
-    manifest : path of the YAML manifest (source = manifest), relative paths resolved against ``base_dir``.
+    manifest : path of the YAML manifest (source = manifest), a relative path is relative to ``base_dir``
+        (default: the working folder, the apps' rule for every path a user types).
     include : optional subset of object names, in the order to use (empty = all, in set order).
     """
 

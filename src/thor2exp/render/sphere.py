@@ -99,7 +99,10 @@ class ViewSphereParams:
                 if isinstance(v, float) and v.is_integer():
                     object.__setattr__(self, k, int(v))
                 else:
-                    raise ConfigError(f"render.views.{k} must be an integer (angles are integer degrees), got {v!r}")
+                    what = ("whole degrees (the angles name the view files)" if k.endswith("_deg") else
+                            "whole pixels" if k in ("width", "height") else "depth PNG units per metre")
+                    raise ConfigError(f"render.views.{k}={v!r}: must be an integer ({what}), e.g. "
+                                      f"render.views.{k}={getattr(type(self), k, 1)}")
         if self.azimuth_step_deg <= 0 or self.polar_step_deg <= 0:
             raise ConfigError("render.views.azimuth_step_deg and polar_step_deg must be > 0 (THOR: 5)")
         if not 0 <= self.azimuth_start_deg <= self.azimuth_stop_deg < 360:

@@ -1,0 +1,112 @@
+"""SIGINT / SIGTERM for the apps: stop the worker pools, keep what is finished, exit with 130 / 143.
+
+The apps' pools (descriptor cache, renderer, FrameDescriber) start their workers with ``spawn`` and write every
+result atomically (temporary file or folder + rename), so whatever a worker had not finished leaves no trace and
+a rerun resumes. What this module adds is the stop itself:
+
+* :func:`handle_signals` (used by :mod:`thor2exp.cli` around one app run) turns SIGTERM and SIGINT into an
+  :class:`Interrupted` exception in the main process, after terminating every worker process it started
+  (``multiprocessing.active_children``). The exception unwinds the pools' own ``finally`` blocks, which join the
+  (now dead) workers. Without it a SIGTERM kills only the main process and the workers run on as orphans.
+* A Ctrl-C in a terminal signals the whole process group; the workers started inside :func:`handle_signals`
+  inherit SIGINT blocked, so the main process, not each worker, decides what happens (no worker tracebacks).
+  :func:`ignore_interrupts_in_worker` does the same for a pool started elsewhere (call it in its initializer).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import signal
+import threading
+from typing import Iterator
+
+__all__ = ["Interrupted", "EXIT_CODES", "handle_signals", "ignore_interrupts_in_worker", "stop_workers"]
+
+#: Conventional exit status of a run stopped by a signal: 128 + the signal number.
+EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+class Interrupted(BaseException):
+    """The run was stopped by SIGINT / SIGTERM. A ``BaseException`` (like ``KeyboardInterrupt``), so code that
+    catches ``Exception`` to count or report failures does not swallow it."""
+
+    def __init__(self, signum: int):
+        self.signum = int(signum)
+        super().__init__(signal.Signals(self.signum).name)
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES.get(self.signum, 128 + self.signum)
+
+
+def stop_workers(timeout: float = 5.0) -> int:
+    """Terminate (SIGTERM, then SIGKILL after ``timeout`` s) every live process this process started through
+    ``multiprocessing``; returns how many there were."""
+    children = multiprocessing.active_children()
+    for p in children:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    for p in children:
+        with contextlib.suppress(Exception):
+            p.join(timeout)
+            if p.is_alive():
+                p.kill()
+                p.join(1.0)
+    return len(children)
+
+
+def ignore_interrupts_in_worker() -> None:
+    """For pool workers: ignore SIGINT (the main process stops the pool); SIGTERM keeps its default (die)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+#: The signal that carries a Ctrl-C from the watcher thread to the main thread (see :func:`handle_signals`).
+_FORWARD = signal.SIGUSR1
+
+
+@contextlib.contextmanager
+def handle_signals() -> Iterator[None]:
+    """Within the block, SIGINT / SIGTERM stop the worker processes and raise :class:`Interrupted`.
+
+    SIGINT is blocked in the main thread, so every worker process started inside the block inherits it blocked
+    (the signal mask survives ``spawn``'s fork + exec, from the very first instruction of the worker, imports
+    included): a Ctrl-C, which a terminal sends to the whole process group, reaches the main process only. A
+    watcher thread takes it (``sigtimedwait``) and hands it to the main thread as SIGUSR1, which interrupts a
+    blocking wait there at once. A second signal while the first one unwinds kills the remaining workers and
+    exits at once (``os._exit``). Everything is restored on leaving the block.
+    """
+    state: dict[str, int | None] = {"seen": None}
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        signum = signal.SIGINT if signum == _FORWARD else signum
+        if state["seen"] is not None:
+            for p in multiprocessing.active_children():
+                with contextlib.suppress(Exception):
+                    p.kill()
+            os._exit(EXIT_CODES.get(state["seen"], 128 + signum))
+        state["seen"] = signum
+        stop_workers()
+        raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in (*EXIT_CODES, _FORWARD)}
+    old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    stop = threading.Event()
+    main = threading.main_thread().ident
+
+    def watch() -> None:  # runs with SIGINT blocked too (inherited), so only sigtimedwait takes it
+        while not stop.is_set():
+            if signal.sigtimedwait({signal.SIGINT}, 0.2) is not None and not stop.is_set():
+                signal.pthread_kill(main, _FORWARD)
+
+    watcher = threading.Thread(target=watch, name="thor2exp-sigint", daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        watcher.join(1.0)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
+        for s, h in previous.items():
+            signal.signal(s, h)
