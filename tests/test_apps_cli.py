@@ -235,6 +235,12 @@ def _stop(tmp_path: Path, name: str, args: list[str], sig: int, group: bool) -> 
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         kids = _wait_for_workers(psutil.Process(p.pid), 2)
+        if group:  # a terminal's Ctrl-C reaches every worker too: they start with SIGINT blocked
+            for k in kids:
+                if "spawn_main" in " ".join(k.cmdline()):
+                    mask = next(ln for ln in Path(f"/proc/{k.pid}/status").read_text().splitlines()
+                                if ln.startswith("SigBlk:"))
+                    assert int(mask.split()[1], 16) & (1 << (signal.SIGINT - 1)), f"worker {k.pid}: {mask}"
         time.sleep(0.5)
         if group:
             os.killpg(p.pid, sig)
@@ -261,7 +267,7 @@ def test_prepare_stops_its_workers_on_a_signal(big_views, tmp_path, sig, group, 
     rc, out, err, alive = _stop(tmp_path, "thor2-prepare", args, sig, group)
     assert rc == code, err[-3000:]
     assert alive == [], f"processes survived the run: {alive}"
-    assert "Traceback" not in err, err[-3000:]
+    assert "Traceback" not in err, err[-6000:]
     lines = [ln for ln in err.splitlines() if ln.startswith("thor2-prepare: stopped by")]
     assert len(lines) == 1 and f"stopped by {signal.Signals(sig).name}" in lines[0]
     assert f"cache_dir={tmp_path / 'cache'}" in lines[0] and "run the same command again" in lines[0]

@@ -91,6 +91,11 @@ def handle_signals() -> Iterator[None]:
         raise Interrupted(signum)
 
     previous = {s: signal.signal(s, on_signal) for s in (*EXIT_CODES, _FORWARD)}
+    # multiprocessing starts its resource tracker with SIGINT / SIGTERM blocked and *unblocks* them afterwards,
+    # which would undo the block below: start it first (a no-op when it runs already).
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
     old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     stop = threading.Event()
     main = threading.main_thread().ident
