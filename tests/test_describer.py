@@ -15,7 +15,7 @@ from thor2exp.describe import DescribeParams, describe_frame
 from thor2exp.describer import DescriberError, FrameDescriber
 from thor2exp.errors import DatasetError, EmptyMask, NoValidDepth
 from thor2exp.geometry import FrameWindow, instance_boxes, object_cloud, object_window, window_cloud
-from thor2exp.geometry._checks import FrameInputError
+from thor2exp.geometry.checks import FrameInputError
 from thor2exp.geometry.testing import demo_frame
 
 K = Intrinsics.uwis()

@@ -10,7 +10,7 @@ from thor2exp.descriptors import DescriptorParams, ImageGrid, compute_descriptor
 from thor2exp.descriptors import images as im
 from thor2exp.descriptors.diagrams import split_pairs, thor_pairs, thor_pairs_keys
 from thor2exp.descriptors.params import DiagramParams, SliceParams, Tops2Params
-from thor2exp.descriptors.slicing import _layers, column_index, lattice_column_index, round_keys
+from thor2exp.descriptors.slicing import column_index, lattice_column_index, round_keys, z_layers
 from thor2exp.descriptors.testing import FakePalette, aligned_cloud
 from thor2exp.errors import EmptyDiagram, ExtentOverflow
 
@@ -86,7 +86,7 @@ def test_layers_equal_unique(rng):
         if rng.uniform() < 0.5:
             z = np.where(z > 0.3, z + 0.5, z)
         for d in (0, 1, 2):
-            layer, levels = _layers(z, d)
+            layer, levels = z_layers(z, d)
             rl, rv = ref.layers(z, d)
             assert same(layer, rl) and same(levels, rv)
 
@@ -98,7 +98,7 @@ def test_column_pairs_and_images(rng):
         pts = _cloud(rng, i)
         if (np.round(pts[:, 0], 2) > columns[-1]).any():
             continue
-        layer, levels = _layers(pts[:, 2], 1)
+        layer, levels = z_layers(pts[:, 2], 1)
         col = column_index(np.round(pts[:, 0], 2), columns)
         ky = round_keys(pts[:, 1], 2)
         pl, birth, death = thor_pairs(layer, col, np.round(pts[:, 1], 2), len(levels), columns)

@@ -357,7 +357,7 @@ def test_face_curvature_equals_the_reference_bit_for_bit(rng):
 def test_segment_gradient_equals_numpy_per_segment(rng):
     """The vectorised per-line gradient (for the flow rule's lines) equals np.gradient on each segment bit for bit:
     uniform and non-uniform spacings, two-point segments, repeated coordinates (zero spacing -> inf / NaN)."""
-    from thor2exp.geometry._fast import segment_diff_last, segment_gradient
+    from thor2exp.geometry.reductions import segment_diff_last, segment_gradient
 
     segs = [rng.uniform(0, 1, 7), np.arange(5) * 0.01, np.array([0.3, 0.3]), np.array([0.1, 0.2]),
             np.round(rng.uniform(0, 0.1, 9), 2), np.array([0.5, 0.5, 0.5]), np.cumsum(rng.uniform(0, 1, 30)),

@@ -292,7 +292,7 @@ def test_digitize_uniform_equals_numpy(seed, right, kind):
 
 
 def test_col_min_max_bit_identical(rng):
-    from thor2exp.geometry._fast import col_max, col_min
+    from thor2exp.geometry.reductions import col_max, col_min
 
     for a in (rng.normal(size=(1, 3)), rng.normal(size=(500, 3)), rng.integers(-9, 9, (77, 3)),
               np.asfortranarray(rng.normal(size=(40, 2))), rng.normal(size=(30, 5))[::2, 1:4]):

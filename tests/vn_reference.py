@@ -16,7 +16,7 @@ from thor2exp.descriptors.diagrams import filter_pairs, split_pairs, thor_pairs
 from thor2exp.descriptors.slicing import column_index
 from thor2exp.descriptors.tops2 import _MAX_COUNT_CELLS, strips_for
 from thor2exp.errors import DegenerateGeometry, RasterOverflow, TooFewPoints
-from thor2exp.geometry._fast import col_min
+from thor2exp.geometry.reductions import col_min
 from thor2exp.geometry.normalize import AlignedObject, ViewParams
 from thor2exp.geometry.transforms import append_markers, rot_x, rot_y, rot_z
 

@@ -39,7 +39,7 @@ from .geometry import (
     view_facts,
     window_cloud,
 )
-from .geometry._checks import FrameInputError, check_frame
+from .geometry.checks import FrameInputError, check_frame
 
 __all__ = [
     "DESCRIBE_VERSION",
@@ -263,7 +263,7 @@ def _apply_order(cloud: ObjectCloud, order: np.ndarray | None) -> ObjectCloud:
     rows = (np.take(p, order, axis=0), np.take(c, order, axis=0), b[order])
     for a in rows:
         a.setflags(write=False)
-    return (ObjectCloud._trusted if isinstance(cloud, ObjectCloud) else ObjectCloud)(*rows, cloud.instance_id)
+    return (ObjectCloud.from_checked if isinstance(cloud, ObjectCloud) else ObjectCloud)(*rows, cloud.instance_id)
 
 
 def describe_cloud(cloud: ObjectCloud, params: DescribeParams = DescribeParams(), palette: Any = None

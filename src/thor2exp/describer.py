@@ -41,7 +41,7 @@ from .describe import (DescribeParams, FrameResult, ObjectDescriptor, describe_f
                        describe_window, frame_plan, frame_result, largest_first, missing_instance)
 from .errors import ObjectSkip, Thor2Error
 from .geometry import FrameWindow, object_window
-from .geometry._checks import FrameInputError
+from .geometry.checks import FrameInputError
 
 if TYPE_CHECKING:
     from .data.frames import Frame, FrameReader

@@ -21,7 +21,8 @@ N_SRGB = 1 << 24
 HUE_MODES = ("atan2", "arctan")
 
 
-def _colour():
+def colour_science():
+    """The ``colour`` (colour-science) module, imported lazily and without its optional-package warnings."""
     # colour-science prints a warning about optional packages on import; it is noise here.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -31,7 +32,8 @@ def _colour():
 
 def d65_xy() -> np.ndarray:
     """CIE 1931 2° D65 chromaticity (0.3127, 0.3290), the illuminant of both sRGB and the CIELAB white."""
-    return np.asarray(_colour().CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"], dtype=np.float64)
+    ccs = colour_science().CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]
+    return np.asarray(ccs["D65"], dtype=np.float64)
 
 
 def check_rgb_uint8(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
@@ -88,7 +90,7 @@ def index_rgb(index: np.ndarray) -> np.ndarray:
 def srgb_tables() -> tuple[np.ndarray, np.ndarray]:
     """colour-science's sRGB decoding of the 256 code values (IEC 61966-2-1), (256,) float64, and its
     RGB -> XYZ matrix (3, 3) (non-negative entries)."""
-    colour = _colour()
+    colour = colour_science()
     space = colour.RGB_COLOURSPACES["sRGB"]
     decoded = np.asarray(space.cctf_decoding(np.arange(256, dtype=np.float64) / 255.0), dtype=np.float64)
     return decoded, np.asarray(space.matrix_RGB_to_XYZ, dtype=np.float64)
@@ -96,13 +98,15 @@ def srgb_tables() -> tuple[np.ndarray, np.ndarray]:
 
 def srgb_float_decode(v: np.ndarray) -> np.ndarray:
     """colour-science's sRGB decoding (IEC 61966-2-1) of real values ``v`` in [0, 1], any shape."""
-    colour = _colour()
+    colour = colour_science()
     return np.asarray(colour.RGB_COLOURSPACES["sRGB"].cctf_decoding(np.asarray(v, dtype=np.float64)),
                       dtype=np.float64)
 
 
-def _linear_to_lab(lin: list[np.ndarray], matrix: np.ndarray, dtype: type) -> np.ndarray:
-    colour = _colour()
+def linear_to_lab(lin: list[np.ndarray], matrix: np.ndarray, dtype: type) -> np.ndarray:
+    """CIELAB (D65) ``dtype`` (N, 3) of linear-light RGB given as three (N,) columns ``lin``, through the 3 x 3
+    RGB -> XYZ ``matrix`` (evaluated element by element, so every row rounds the same wherever it sits)."""
+    colour = colour_science()
     # XYZ = M · linear, written out per element (position-independent rounding, unlike BLAS kernels)
     xyz = np.stack([lin[0] * matrix[k, 0] + lin[1] * matrix[k, 1] + lin[2] * matrix[k, 2] for k in range(3)],
                    axis=-1)
@@ -127,7 +131,7 @@ def srgb_to_lab(rgb: np.ndarray, chunk: int = DEFAULT_CHUNK, dtype: type = np.fl
     out = np.empty((rgb.shape[0], 3), dtype=dtype)
     for start in range(0, rgb.shape[0], chunk):
         part = rgb[start:start + chunk]
-        out[start:start + chunk] = _linear_to_lab([decoded[part[:, i]] for i in range(3)], matrix, dtype)
+        out[start:start + chunk] = linear_to_lab([decoded[part[:, i]] for i in range(3)], matrix, dtype)
     return out
 
 
@@ -138,7 +142,7 @@ def srgb_float_to_lab(rgb01: np.ndarray) -> np.ndarray:
         raise ValueError(f"rgb01: expected shape (N, 3), got {rgb01.shape}")
     _, matrix = srgb_tables()
     lin = srgb_float_decode(rgb01)
-    return _linear_to_lab([lin[:, i] for i in range(3)], matrix, np.float64)
+    return linear_to_lab([lin[:, i] for i in range(3)], matrix, np.float64)
 
 
 def iter_all_srgb(chunk: int = DEFAULT_CHUNK) -> Iterator[tuple[int, np.ndarray]]:

@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import ConfigError
-from .lab import N_SRGB, _linear_to_lab, lens, rgb_index, srgb_float_decode, srgb_tables, srgb_to_lab
+from .lab import N_SRGB, linear_to_lab, lens, rgb_index, srgb_float_decode, srgb_tables, srgb_to_lab
 from .search import nearest_hyab
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -181,7 +181,7 @@ def block_bounds(origin: np.ndarray, side: int, model: "MembershipModel") -> dic
     h = (side - 1) / 2.0
     half = model.half_decoded
     lin_c = half[2 * origin + (side - 1)]
-    lab = _linear_to_lab([lin_c[:, i] for i in range(3)], model.matrix, np.float64)
+    lab = linear_to_lab([lin_c[:, i] for i in range(3)], model.matrix, np.float64)
     matrix, white = model.matrix, model.white
     t_lo = _xyz_over_white(half[2 * origin], matrix, white)  # monotone in every code: matrix >= 0
     t_hi = _xyz_over_white(half[2 * (origin + (side - 1))], matrix, white)
@@ -227,9 +227,9 @@ def block_bounds(origin: np.ndarray, side: int, model: "MembershipModel") -> dic
 
 
 def _white_xyz() -> np.ndarray:
-    from .lab import _colour, d65_xy
+    from .lab import colour_science, d65_xy
 
-    return np.asarray(_colour().xy_to_XYZ(d65_xy()), dtype=np.float64)
+    return np.asarray(colour_science().xy_to_XYZ(d65_xy()), dtype=np.float64)
 
 
 UNDECIDED = -2

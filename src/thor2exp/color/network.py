@@ -403,9 +403,9 @@ def similarity_matrix(n_c: int, edges: np.ndarray, weights: np.ndarray) -> np.nd
 
 def lab_to_srgb_uint8(lab: np.ndarray) -> np.ndarray:
     """(N, 3) CIELAB (D65) -> (N, 3) uint8 sRGB, clipped to the gamut and rounded (for drawing)."""
-    from .lab import _colour
+    from .lab import colour_science
 
-    colour = _colour()
+    colour = colour_science()
     if lab.shape[0] == 0:
         return np.zeros((0, 3), dtype=np.uint8)
     rgb = colour.XYZ_to_sRGB(colour.Lab_to_XYZ(np.asarray(lab, dtype=np.float64), d65_xy()))

@@ -9,7 +9,7 @@ import numpy as np
 from .diagrams import filter_pairs, ph0_diagrams, split_pairs, thor_pairs, thor_pairs_keys
 from .images import column_pair_images, persistence_images
 from .params import DescriptorParams, strip_grid
-from .slicing import _layers, check_points, column_index, lattice_column_index, round_keys, slice_cloud
+from .slicing import check_points, column_index, lattice_column_index, round_keys, slice_cloud, z_layers
 from .tops import tops_vector
 from .tops2 import (Palette, check_colors, color_embeddings, color_embeddings_cells, strip_index, strips_for,
                     tops2_vector)
@@ -121,7 +121,7 @@ def _thor_table(pts: np.ndarray, colors: np.ndarray | None, palette: Palette | N
     sp, dp = params.slices, params.diagrams
     f = 10.0 ** sp.xy_decimals
     kx = round_keys(pts[:, 0], sp.xy_decimals)
-    layer, levels = _layers(pts[:, 2], sp.z_decimals)
+    layer, levels = z_layers(pts[:, 2], sp.z_decimals)
     n_layers = int(levels.shape[0])
     n_keep = n_layers if params.max_layers is None else min(n_layers, params.max_layers)
     columns = dp.columns()

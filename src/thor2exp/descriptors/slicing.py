@@ -86,11 +86,11 @@ def slice_cloud(points: np.ndarray, params: SliceParams) -> Slices:
     pts = check_points(points)
     x = np.round(pts[:, 0], params.xy_decimals)
     y = np.round(pts[:, 1], params.xy_decimals)
-    layer, levels = _layers(pts[:, 2], params.z_decimals)
+    layer, levels = z_layers(pts[:, 2], params.z_decimals)
     return Slices(x=x, y=y, layer=layer, z_levels=levels)
 
 
-def _layers(z: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndarray]:
+def z_layers(z: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndarray]:
     """Layer index (N,) int64 and sorted unique levels of ``np.round(z, decimals)``.
 
     ``np.round(z, d)`` is ``rint(z * 10**d) / 10**d``; the integers ``k = rint(z * 10**d)`` have the same order

@@ -66,7 +66,7 @@ from .transforms import (
     translate_to_origin,
 )
 from .window import FrameWindow, object_window, window_cloud
-from ._checks import FrameInputError
+from .checks import FrameInputError
 
 __all__ = [
     "AlignedObject", "CAM1", "CAM2", "CloudParams", "FactsParams", "FrameInputError", "FrameWindow", "ObjectCloud",

@@ -26,9 +26,8 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..errors import ConfigError, EmptyMask, NoValidDepth, TooFewPoints
-from ._checks import FrameInputError, check_frame
-from .filters import (_check_outlier_params, _check_points, _check_voxel, open3d_voxel_rank, radius_keep_columns,
-                      voxel_columns)
+from .checks import FrameInputError, check_frame, check_outlier_params, check_points, check_voxel
+from .filters import open3d_voxel_rank, radius_keep_columns, voxel_columns
 
 __all__ = [
     "CloudParams",
@@ -141,9 +140,9 @@ class ObjectCloud:
         object.__setattr__(self, "instance_id", int(self.instance_id))
 
     @classmethod
-    def _trusted(cls, points: np.ndarray, colors: np.ndarray, boundary: np.ndarray,
-                 instance_id: int = 0) -> "ObjectCloud":
-        """Internal constructor without the checks, for arrays that already pass them: fresh, read-only, owning
+    def from_checked(cls, points: np.ndarray, colors: np.ndarray, boundary: np.ndarray,
+                     instance_id: int = 0) -> "ObjectCloud":
+        """Constructor without the checks, for arrays that already pass them: fresh, read-only, owning
         (N, 3) C-contiguous finite float64 points, (N, 3) uint8 colours, (N,) bool flags (the cloud builders'
         outputs and their row permutations). Same object as ``ObjectCloud(...)`` would build, without copies."""
         cloud = object.__new__(cls)
@@ -319,7 +318,7 @@ def filter_object_points(points: np.ndarray, colors: np.ndarray, boundary: np.nd
     if boundary.shape != (n,) or boundary.dtype != np.bool_:
         raise FrameInputError(f"boundary must be ({n},) bool, got {boundary.shape} {boundary.dtype}")
     black = ~boundary
-    bp = _check_points(points[black])  # float64, finite (as voxel_down_sample checks)
+    bp = check_points(points[black])  # float64, finite (as voxel_down_sample checks)
     rp = points[boundary]
     return _assemble_cloud((bp[:, 0], bp[:, 1], bp[:, 2]), colors[black], (rp[:, 0], rp[:, 1], rp[:, 2]),
                            colors[boundary], params, instance_id)
@@ -342,13 +341,13 @@ def _assemble_cloud(black: tuple[np.ndarray, np.ndarray, np.ndarray], black_colo
     n_red = len(red_colors)
     means, counts, csums = [np.zeros(0)] * 3, np.zeros(0), [np.zeros(0)] * 3
     if len(black[0]):
-        _check_voxel(params.voxel_size_m)
+        check_voxel(params.voxel_size_m)
         means, counts, csums = voxel_columns(*black, params.voxel_size_m, black_colors)
         rank = None
         if params.voxel_order == "open3d":
             rank = open3d_voxel_rank(*black, params.voxel_size_m, means)
         if params.filter_outliers:
-            _check_outlier_params(params.outlier_nb_points, params.outlier_radius_m)
+            check_outlier_params(params.outlier_nb_points, params.outlier_radius_m)
             keep = radius_keep_columns(*means, params.outlier_nb_points, params.outlier_radius_m)
             if not keep.all():
                 means, counts, csums = [a[keep] for a in means], counts[keep], [s[keep] for s in csums]
@@ -381,7 +380,7 @@ def _assemble_cloud(black: tuple[np.ndarray, np.ndarray, np.ndarray], black_colo
     flags[n_black:] = True
     for a in (pts, cols, flags):
         a.setflags(write=False)  # fresh arrays: frozen in place, no copy
-    return (ObjectCloud._trusted if trusted else ObjectCloud)(pts, cols, flags, instance_id)
+    return (ObjectCloud.from_checked if trusted else ObjectCloud)(pts, cols, flags, instance_id)
 
 
 def _pixel_colors(rgb: np.ndarray, sel: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError, DegenerateFlow
-from ._fast import col_max, col_min, segment_diff_last, segment_gradient
+from .reductions import col_max, col_min, segment_diff_last, segment_gradient
 
 __all__ = [
     "FactsParams",

@@ -22,12 +22,11 @@ keep their input-order accumulation (``np.bincount``).
 from __future__ import annotations
 
 import functools
-import math
 
 import numpy as np
 
-from ..errors import ConfigError
-from ._fast import col_max, col_min
+from .checks import check_outlier_params, check_points, check_voxel
+from .reductions import col_max, col_min
 
 __all__ = ["voxel_down_sample", "voxel_indices", "open3d_voxel_rank", "radius_outlier_mask", "radius_counts_exact"]
 
@@ -51,31 +50,14 @@ _BLOCK = 1 << 21
 _MAX_PACKED_COUNT = (1 << 17) // 255
 
 
-def _check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
-    if not np.issubdtype(points.dtype, np.floating):
-        raise TypeError(f"{name} must be a float array, got dtype {points.dtype}")
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    if points.size and not np.isfinite(points).all():
-        raise ValueError(f"{name} contains NaN or inf; remove invalid points first")
-    return points
-
-
-def _check_voxel(voxel: float) -> None:
-    if not (voxel > 0 and math.isfinite(voxel)):
-        raise ConfigError(f"voxel size must be a finite number > 0, got {voxel!r}")
-
-
 def voxel_indices(points: np.ndarray, voxel: float) -> np.ndarray:
     """Open3D's integer voxel index of every point, (N, 3) int64 (spec §3.1 step 2, Appendix D).
 
     ``floor((p - (p_min - voxel/2)) / voxel)`` evaluated in the same order as Open3D's
     ``VoxelDownSample`` (the anchor ``p_min - 0.5 voxel`` is formed first).
     """
-    points = _check_points(points)
-    _check_voxel(voxel)
+    points = check_points(points)
+    check_voxel(voxel)
     if len(points) == 0:
         return np.zeros((0, 3), dtype=np.int64)
     return np.stack([_axis_voxel_index(points[:, d], voxel) for d in range(3)], axis=1)
@@ -110,7 +92,7 @@ def voxel_down_sample(points: np.ndarray, voxel: float, colors: np.ndarray | Non
     (M, 3) float64 mean colours (``None`` when no colours were given). Rounding averaged uint8 colours back to
     integers is the caller's choice (:func:`thor2exp.geometry.cloud.round_colors`).
     """
-    points = _check_points(points)
+    points = check_points(points)
     n = len(points)
     if colors is not None:
         colors = np.asarray(colors)
@@ -118,7 +100,7 @@ def voxel_down_sample(points: np.ndarray, voxel: float, colors: np.ndarray | Non
             raise ValueError(f"colors must have shape ({n}, 3) like points, got {colors.shape}")
     if n == 0:
         return np.zeros((0, 3)), (None if colors is None else np.zeros((0, 3)))
-    _check_voxel(voxel)
+    check_voxel(voxel)
     means, counts, csums = voxel_columns(points[:, 0], points[:, 1], points[:, 2], voxel, colors)
     out = np.stack(means, axis=1)
     out_c = None if csums is None else np.stack([s / counts for s in csums], axis=1)
@@ -231,7 +213,7 @@ def radius_counts_exact(points: np.ndarray, radius: float, queries: np.ndarray |
     The reference implementation for tests and the fallback of :func:`radius_outlier_mask`. (N,) int64 for
     ``queries`` (indices into ``points``; all points when ``None``).
     """
-    points = _check_points(points)
+    points = check_points(points)
     n = len(points)
     if queries is None:
         queries = np.arange(n)
@@ -265,16 +247,9 @@ def radius_outlier_mask(points: np.ndarray, nb_points: int, radius: float) -> np
     -------
     (N,) bool keep-mask, in input order.
     """
-    points = _check_points(points)
-    _check_outlier_params(nb_points, radius)
+    points = check_points(points)
+    check_outlier_params(nb_points, radius)
     return radius_keep_columns(points[:, 0], points[:, 1], points[:, 2], nb_points, radius)
-
-
-def _check_outlier_params(nb_points: int, radius: float) -> None:
-    if isinstance(nb_points, bool) or not isinstance(nb_points, (int, np.integer)) or nb_points < 1:
-        raise ConfigError(f"outlier nb_points must be an integer >= 1 (THOR: 220), got {nb_points!r}")
-    if not (radius > 0 and math.isfinite(radius)):
-        raise ConfigError(f"outlier radius must be a finite number > 0 (THOR: 0.05 m), got {radius!r}")
 
 
 def radius_keep_columns(x: np.ndarray, y: np.ndarray, z: np.ndarray, nb_points: int, radius: float) -> np.ndarray:

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import ConfigError, DegenerateGeometry, RasterOverflow, TooFewPoints
 from .cloud import ObjectCloud, frozen
-from ._fast import col_min
+from .reductions import col_min
 from .transforms import add_cols, append_markers, mean_rows, rot_x, rot_y, rot_z, sub_cols, sub_cols_inplace
 
 __all__ = [

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..errors import ConfigError, NoValidDepth, TooFewPoints
-from ._checks import check_depth, check_rgb, FrameInputError
+from .checks import check_depth, check_rgb, FrameInputError
 from .cloud import round_colors
 from .filters import voxel_down_sample
 from .normalize import AlignedObject, ViewParams, normalize_view

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from ._fast import col_min
+from .reductions import col_min
 
 __all__ = [
     "CAM1",

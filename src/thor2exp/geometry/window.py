@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
-from ._checks import FrameInputError
+from .checks import FrameInputError
 from .cloud import CloudParams, ObjectCloud, object_cloud
 
 __all__ = ["FrameWindow", "object_window", "window_cloud"]
@@ -70,7 +70,7 @@ def object_window(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, box:
     on each side, clipped to the frame (the whole frame with ``boundary_compat`` at the top / left border).
 
     The window's arrays are compact copies (cheap to send to a worker process). The frame arrays are not
-    validated here (:func:`~thor2exp.geometry._checks.check_frame` does that).
+    validated here (:func:`~thor2exp.geometry.checks.check_frame` does that).
     """
     H, W = labels.shape
     if boundary_compat and (box[0] == 0 or box[2] == 0):

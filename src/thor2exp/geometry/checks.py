@@ -1,13 +1,17 @@
-"""Boundary validation of frame arrays (shapes, dtypes) shared by the geometry stage and ``describe``."""
+"""Boundary validation shared by the geometry stage and ``describe``: frame arrays (shapes, dtypes), point
+arrays and the filter parameters of voxel down-sampling / radius outlier removal."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from ..camera import Intrinsics
-from ..errors import Thor2Error
+from ..errors import ConfigError, Thor2Error
 
-__all__ = ["FrameInputError", "check_frame", "check_rgb", "check_depth"]
+__all__ = ["FrameInputError", "check_frame", "check_rgb", "check_depth", "check_labels", "check_points", "check_voxel",
+           "check_outlier_params"]
 
 
 class FrameInputError(Thor2Error, ValueError):
@@ -68,3 +72,33 @@ def check_frame(rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray | None,
     if labels is not None:
         labels = check_labels(labels, shape)
     return rgb, depth_m, labels
+
+
+# -- point arrays and filter parameters (voxel down-sampling, radius outlier removal) --------------------------
+
+
+def check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
+    """(N, 3) finite float points -> C-contiguous float64 (ValueError / TypeError naming ``name``)."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
+    if not np.issubdtype(points.dtype, np.floating):
+        raise TypeError(f"{name} must be a float array, got dtype {points.dtype}")
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if points.size and not np.isfinite(points).all():
+        raise ValueError(f"{name} contains NaN or inf; remove invalid points first")
+    return points
+
+
+def check_voxel(voxel: float) -> None:
+    """A voxel edge length must be finite and > 0 (ConfigError)."""
+    if not (voxel > 0 and math.isfinite(voxel)):
+        raise ConfigError(f"voxel size must be a finite number > 0, got {voxel!r}")
+
+
+def check_outlier_params(nb_points: int, radius: float) -> None:
+    """Radius outlier removal: ``nb_points`` an integer >= 1, ``radius`` finite and > 0 (ConfigError)."""
+    if isinstance(nb_points, bool) or not isinstance(nb_points, (int, np.integer)) or nb_points < 1:
+        raise ConfigError(f"outlier nb_points must be an integer >= 1 (THOR: 220), got {nb_points!r}")
+    if not (radius > 0 and math.isfinite(radius)):
+        raise ConfigError(f"outlier radius must be a finite number > 0 (THOR: 0.05 m), got {radius!r}")
