@@ -1,6 +1,6 @@
 """Mapper colour network: full build (incl. the 256³ membership), query speed, loading.
 
-* ``lab``: sRGB -> CIELAB of all 256³ colours in 1 Mi chunks (``all_srgb_lab``), seconds and the peak RSS
+* ``lab``: sRGB -> CIELAB of all 256³ colours in 1 Mi chunks (:func:`all_srgb_lab` below), seconds and the peak RSS
   (measured first, in a fresh process); target < 1 GB.
 * ``build``: ``ColorNetwork.build`` with the defaults (32³ grid; ``--quick``: 16³) and 2 k-d tree threads,
   wall seconds and the peak RSS of this process; targets <= 120 s and <= 4 GB.
@@ -22,9 +22,20 @@ import numpy as np
 from benchmarks._util import median_time, peak_rss_mb, result
 
 
+def all_srgb_lab() -> np.ndarray:
+    """CIELAB (float64) of all 256³ sRGB colours, (16777216, 3), row ``i`` = colour ``index_rgb(i)``, converted in
+    the library's default chunks. Memory: the output (384 MiB) plus one chunk of temporaries."""
+    from thor2exp.color.lab import DEFAULT_CHUNK, N_SRGB, index_rgb, srgb_to_lab
+
+    out = np.empty((N_SRGB, 3), dtype=np.float64)
+    for start in range(0, N_SRGB, DEFAULT_CHUNK):
+        stop = min(start + DEFAULT_CHUNK, N_SRGB)
+        out[start:stop] = srgb_to_lab(index_rgb(np.arange(start, stop, dtype=np.int64)))
+    return out
+
+
 def run(quick: bool) -> list[dict]:
     from thor2exp.color import ColorNetwork, ColorNetworkParams
-    from thor2exp.color.lab import all_srgb_lab
 
     rows = []
     rss0 = peak_rss_mb()

@@ -155,7 +155,7 @@ def _bench_precompute(quick: bool) -> list[dict]:
 def _small_colornet(cache_dir: Path):
     """A small colour network for the TOPS2 rows (the colour engineer's test network when available)."""
     try:
-        from thor2exp.color.testing import small_network
+        from thor2exp.testing.color import small_network
     except ImportError:
         return None
     net = small_network()

@@ -4,7 +4,7 @@
   for a typical object of ~5,000 points (the demo frame's object closest to that size), single thread,
   target <= 5 ms median; with its parts (VN + final transforms, of which the convex hull; TOPS + TOPS2).
 * ``frame``: a synthetic 1280 x 720 frame with six boxes / cylinders at 0.8-1.5 m
-  (``thor2exp.geometry.testing.demo_frame``: analytic ray casting, 0.5 mm depth noise, millimetre depth),
+  (``thor2exp.testing.geometry.demo_frame``: analytic ray casting, 0.5 mm depth noise, millimetre depth),
   images -> clouds (filters) -> descriptors (TOPS + TOPS2) -> view facts, by a warm
   :class:`~thor2exp.describer.FrameDescriber` with 2 worker processes (the objects of the frame shared between
   them; results checked equal to ``describe_frame``), target <= 60 ms. ``cpu_ms_main`` is the calling process's
@@ -64,7 +64,7 @@ def _median(fn, repeat: int, warmup: int = 2) -> tuple[float, float]:
 
 
 def _palette():
-    from thor2exp.color.testing import small_network
+    from thor2exp.testing.color import small_network
 
     with tempfile.TemporaryDirectory() as tmp:
         return small_network(tmp)
@@ -90,7 +90,7 @@ def run(quick: bool = False) -> list[dict]:
         slice_diagrams,
     )
     from thor2exp.geometry import align_object, instance_boxes, obb_axes, object_cloud, view_facts
-    from thor2exp.geometry.testing import demo_frame
+    from thor2exp.testing.geometry import demo_frame
 
     rep = 5 if quick else 25
     rows: list[dict] = []

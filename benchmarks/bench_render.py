@@ -9,6 +9,7 @@ the default parameters at 1280 x 720, one level each of none / low / high.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -18,8 +19,37 @@ import numpy as np
 from benchmarks._util import median_time, result
 
 
+def render_views_per_second(obj=None, n_views: int = 144, workers: int = 2, width: int = 800, height: int = 600,
+                            chunk_views: int = 24) -> dict:
+    """Wall-clock views per second for ONE object (a ``thor2exp.render.ObjectSpec``) at width x height, rendering
+    *and* writing the PNGs through ``render_view_library`` into a fresh temporary folder (pool start-up included).
+
+    ``obj`` defaults to the procedural ``mug_red``. ``n_views`` is rounded up to whole 72-view azimuth rings
+    (5° steps, polar rings from 10° upward). Returns ``{"views", "seconds", "views_per_second", "workers",
+    "width", "height", "object"}``.
+    """
+    from thor2exp.render import ViewSphereParams, procedural_objects, render_view_library
+    from thor2exp.render.mesh import write_textured_obj
+
+    if obj is None:
+        obj = next(o for o in procedural_objects(0) if o.name == "mug_red")
+    rings = max(1, math.ceil(n_views / 72))
+    if rings > 33:
+        raise ValueError("render_views_per_second: n_views must be <= 2376")
+    params = ViewSphereParams(width=width, height=height, polar_start_deg=10, polar_stop_deg=10 + 5 * (rings - 1))
+    with tempfile.TemporaryDirectory(prefix="thor2exp_bench_") as tmp:
+        if obj.path is None:  # write the mesh first so that only view rendering is timed
+            obj = obj.with_path(write_textured_obj(obj.load(), Path(tmp) / "mesh" / obj.name))
+        t0 = time.perf_counter()
+        summary = render_view_library([obj], Path(tmp) / "lib", params, workers=workers, progress=False,
+                                      chunk_views=chunk_views, start_method="spawn")
+        dt = time.perf_counter() - t0
+    return {"views": summary.rendered, "seconds": dt, "views_per_second": summary.rendered / dt,
+            "workers": workers, "width": width, "height": height, "object": obj.name}
+
+
 def run(quick: bool) -> list[dict]:
-    from thor2exp.render import ViewSphereParams, procedural_objects, render_view_library, render_views_per_second
+    from thor2exp.render import ViewSphereParams, procedural_objects, render_view_library
     from thor2exp.render.mesh import write_textured_obj
     from thor2exp.render.scenes import SceneParams, generate_scenes
     from thor2exp.render.sensor import SensorParams, apply_sensor

@@ -19,7 +19,7 @@ from thor2exp.geometry import (
     largest_contour,
     object_cloud,
 )
-from thor2exp.geometry.testing import demo_frame
+from thor2exp.testing.geometry import demo_frame
 
 
 def _row_major_cloud(rgb, depth, labels, k, K, params):

@@ -20,7 +20,7 @@ from thor2exp.color.network import (
     similarity_matrix,
 )
 from thor2exp.color.search import max_nn_hyab
-from thor2exp.color.testing import SMALL_PARAMS, small_network
+from thor2exp.testing.color import SMALL_PARAMS, small_network
 from thor2exp.errors import ConfigError, DatasetError
 
 

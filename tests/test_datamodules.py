@@ -359,7 +359,7 @@ def test_eval_strict_mode_raises_on_the_corrupt_frame(scenes, tmp_path):
 @pytest.fixture(scope="module")
 def small_net(tmp_path_factory):
     """The colour engineer's small network, built once per session (shared by this area's test modules)."""
-    from thor2exp.color.testing import SMALL_PARAMS, small_network
+    from thor2exp.testing.color import SMALL_PARAMS, small_network
 
     base = tmp_path_factory.getbasetemp() / "small_colornet"
     net = small_network(base)

@@ -21,7 +21,7 @@ from thor2exp.describe import (
     describe_synthetic_view,
 )
 from thor2exp.descriptors import DescriptorParams, tops2_vector, tops_vector
-from thor2exp.descriptors.testing import FakePalette
+from thor2exp.testing.descriptors import FakePalette
 from thor2exp.errors import (
     ConfigError,
     DegenerateGeometry,
@@ -41,7 +41,7 @@ from thor2exp.geometry import (
     synthetic_points,
     voxel_down_sample,
 )
-from thor2exp.geometry.testing import Box, box_surface, demo_frame, random_rotation, render_scene
+from thor2exp.testing.geometry import Box, box_surface, demo_frame, random_rotation, render_scene
 
 REPO = Path(__file__).resolve().parents[1]
 U = Intrinsics.uwis()
@@ -280,7 +280,7 @@ def test_compute_facts_off(small_frame):
 
 @pytest.mark.slow
 def test_describe_with_the_real_small_colour_network(small_frame, tmp_path):
-    from thor2exp.color.testing import small_network
+    from thor2exp.testing.color import small_network
 
     net = small_network(tmp_path)
     rgb, depth, labels, _ = small_frame

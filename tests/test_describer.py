@@ -16,7 +16,7 @@ from thor2exp.describer import DescriberError, FrameDescriber
 from thor2exp.errors import DatasetError, EmptyMask, NoValidDepth
 from thor2exp.geometry import FrameWindow, instance_boxes, object_cloud, object_window, window_cloud
 from thor2exp.geometry.checks import FrameInputError
-from thor2exp.geometry.testing import demo_frame
+from thor2exp.testing.geometry import demo_frame
 
 K = Intrinsics.uwis()
 COMPAT = build_params(DescribeParams, {"cloud": {"boundary_compat": True}})
@@ -99,7 +99,7 @@ def test_frame_window_validation():
 
 @pytest.fixture(scope="module")
 def palette(tmp_path_factory):
-    from thor2exp.color.testing import small_network
+    from thor2exp.testing.color import small_network
 
     return small_network(tmp_path_factory.mktemp("palette"))
 

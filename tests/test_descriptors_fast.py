@@ -11,7 +11,7 @@ from thor2exp.descriptors import images as im
 from thor2exp.descriptors.diagrams import split_pairs, thor_pairs, thor_pairs_keys
 from thor2exp.descriptors.params import DiagramParams, SliceParams, Tops2Params
 from thor2exp.descriptors.slicing import column_index, lattice_column_index, round_keys, z_layers
-from thor2exp.descriptors.testing import FakePalette, aligned_cloud
+from thor2exp.testing.descriptors import FakePalette, aligned_cloud
 from thor2exp.errors import EmptyDiagram, ExtentOverflow
 
 

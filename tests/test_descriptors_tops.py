@@ -7,7 +7,7 @@ import pytest
 
 from thor2exp.descriptors import (DescriptorParams, DiagramParams, ImageGrid, SliceParams, compute_descriptors,
                                   persistence_images, slice_cloud, slice_diagrams, tops_images, tops_vector)
-from thor2exp.descriptors.testing import FakePalette, aligned_cloud
+from thor2exp.testing.descriptors import FakePalette, aligned_cloud
 from thor2exp.errors import ExtentOverflow, TooFewPoints
 
 

@@ -8,7 +8,8 @@ import pytest
 from thor2exp.descriptors import (DescriptorParams, DiagramParams, Palette, SliceParams, Tops2Params,
                                   compute_descriptors, slice_cloud, slice_diagrams, tops2_embeddings,
                                   tops2_vector)
-from thor2exp.descriptors.testing import N_SETS, FakePalette, aligned_cloud, color_set_id
+from thor2exp.testing.color import small_network
+from thor2exp.testing.descriptors import N_SETS, FakePalette, aligned_cloud, color_set_id
 
 RED = (255, 0, 0)  # set id 48 of the fake palette
 
@@ -166,9 +167,8 @@ def test_palette_validation(rng):
 
 
 def test_with_the_real_colour_network(rng):
-    """Integration with thor2exp.color (skips until the colour engineer's small_network() exists)."""
-    testing = pytest.importorskip("thor2exp.color.testing")
-    net = testing.small_network()
+    """Integration with the real Mapper colour network of thor2exp.color."""
+    net = small_network()
     assert isinstance(net, Palette)
     pts = aligned_cloud(rng, 600)
     colors = rng.integers(0, 256, (600, 3), dtype=np.uint8)

@@ -20,7 +20,7 @@ from thor2exp.geometry import (
     select_layer,
     view_facts,
 )
-from thor2exp.geometry.testing import box_surface
+from thor2exp.testing.geometry import box_surface
 
 o3d = pytest.importorskip("open3d")
 

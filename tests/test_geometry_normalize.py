@@ -27,7 +27,7 @@ from thor2exp.geometry import (
     rotate_about_centroid,
     translate_to_origin,
 )
-from thor2exp.geometry.testing import box_surface, random_rotation
+from thor2exp.testing.geometry import box_surface, random_rotation
 
 o3d = pytest.importorskip("open3d")
 

@@ -17,7 +17,7 @@ import vn_reference as ref
 from thor2exp.errors import RasterOverflow
 from thor2exp.geometry import ObjectCloud, ViewParams, align_object, need_to_flip, normalize_view, obb_axes
 from thor2exp.geometry import normalize as nz
-from thor2exp.geometry.testing import box_surface, random_rotation
+from thor2exp.testing.geometry import box_surface, random_rotation
 from thor2exp.geometry.transforms import (add_cols, append_markers, mean_rows, rotate_about_centroid, rot_y,
                                           sub_cols, sub_cols_inplace, translate_to_origin)
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Iterator
 
 import numpy as np
 
@@ -143,26 +142,6 @@ def srgb_float_to_lab(rgb01: np.ndarray) -> np.ndarray:
     _, matrix = srgb_tables()
     lin = srgb_float_decode(rgb01)
     return linear_to_lab([lin[:, i] for i in range(3)], matrix, np.float64)
-
-
-def iter_all_srgb(chunk: int = DEFAULT_CHUNK) -> Iterator[tuple[int, np.ndarray]]:
-    """Yield ``(start, rgb)`` chunks of all 256³ colours in :func:`rgb_index` order (rgb: (chunk, 3) uint8)."""
-    for start in range(0, N_SRGB, chunk):
-        yield start, index_rgb(np.arange(start, min(start + chunk, N_SRGB), dtype=np.int64))
-
-
-def all_srgb_lab(chunk: int = DEFAULT_CHUNK, dtype: type = np.float64, progress=None) -> np.ndarray:
-    """CIELAB of all 256³ sRGB colours, (16777216, 3) ``dtype``, row ``i`` = colour :func:`index_rgb` (i).
-
-    ``progress``: optional callable ``progress(done, total)`` called after each chunk.
-    Memory: the output (384 MiB float64) plus one chunk of temporaries.
-    """
-    out = np.empty((N_SRGB, 3), dtype=dtype)
-    for start, rgb in iter_all_srgb(chunk):
-        out[start:start + rgb.shape[0]] = srgb_to_lab(rgb, chunk=chunk, dtype=dtype)
-        if progress is not None:
-            progress(start + rgb.shape[0], N_SRGB)
-    return out
 
 
 def hyab(lab1: np.ndarray, lab2: np.ndarray) -> np.ndarray:

@@ -6,13 +6,13 @@ Public API (docs/render.md has a usage example):
   :func:`load_mesh_manifest`, :func:`hpr_matrix` (Panda3D setHpr), :func:`object_pose`;
 * rendering: :class:`Camera`, :class:`Light`, :class:`Renderer`, :func:`render` -> :class:`RenderResult`;
 * view sphere: :class:`ViewSphereParams`, :class:`LightingParams`, :func:`sphere_camera`, :func:`view_grid`,
-  :func:`render_view_library` -> :class:`LibrarySummary`, :func:`render_views_per_second`;
+  :func:`render_view_library` -> :class:`LibrarySummary`;
 * objects: :func:`procedural_objects`, :func:`write_object_set`, :class:`ObjectSetParams`, :func:`load_object_set`.
 
 (The cluttered-scene modules ``scenes``, ``sensor``, ``app``, ``contact`` build on this API.)
 """
 
-from .library import LibrarySummary, render_view_library, render_views_per_second
+from .library import LibrarySummary, render_view_library
 from .mesh import (
     ObjectSpec,
     TexturedMesh,
@@ -53,7 +53,6 @@ __all__ = [
     "procedural_objects",
     "render",
     "render_view_library",
-    "render_views_per_second",
     "sphere_camera",
     "transform_points",
     "view_grid",

@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
 import os
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -45,7 +44,6 @@ __all__ = [
     "VERSION",
     "LibrarySummary",
     "render_view_library",
-    "render_views_per_second",
     "view_paths",
     "encode_view",
 ]
@@ -393,39 +391,3 @@ def _write_complete(meta, root: Path, grid) -> None:
             raise DatasetError(rp, "a view is missing after rendering (was the folder modified meanwhile?)")
     _write_if_changed(odir / "COMPLETE", json.dumps({"object": o.name, "n_views": len(grid), "key": okey,
                                                       "mesh_sha256": mkey}, sort_keys=True) + "\n")
-
-
-def render_views_per_second(obj: ObjectSpec | None = None, n_views: int = 144, workers: int = 2,
-                            width: int = 800, height: int = 600, out_root: str | Path | None = None,
-                            start_method: str = "spawn", chunk_views: int = 24) -> dict:
-    """Benchmark helper: wall-clock views per second for ONE object at width x height, rendering *and*
-    writing the PNGs through :func:`render_view_library` (pool start-up included).
-
-    ``obj`` defaults to the procedural ``mug_red``. ``n_views`` is rounded up to whole 72-view azimuth rings
-    (5° steps, polar rings from 10° upward). Renders into a fresh temporary folder unless ``out_root`` is given
-    (it must be empty). Returns ``{"views", "seconds", "views_per_second", "workers", "width", "height",
-    "object"}``.
-    """
-    import tempfile
-
-    if obj is None:
-        from .procedural import procedural_objects
-
-        obj = next(o for o in procedural_objects(0) if o.name == "mug_red")
-    rings = max(1, math.ceil(n_views / 72))
-    if rings > 33:
-        raise ConfigError("render_views_per_second: n_views must be <= 2376")
-    params = ViewSphereParams(width=width, height=height, polar_start_deg=10, polar_stop_deg=10 + 5 * (rings - 1))
-    with tempfile.TemporaryDirectory(prefix="thor2exp_bench_") as tmp:
-        root = Path(out_root) if out_root is not None else Path(tmp) / "lib"
-        if root.exists() and any(root.iterdir()):
-            raise ConfigError(f"render_views_per_second: out_root {root} must be empty")
-        # write the mesh first so that only view rendering is timed
-        if obj.path is None:
-            obj = obj.with_path(write_textured_obj(obj.load(), Path(tmp) / "mesh" / obj.name))
-        t0 = time.perf_counter()
-        summary = render_view_library([obj], root, params, workers=workers, progress=False,
-                                      chunk_views=chunk_views, start_method=start_method)
-        dt = time.perf_counter() - t0
-    return {"views": summary.rendered, "seconds": dt, "views_per_second": summary.rendered / dt,
-            "workers": workers, "width": width, "height": height, "object": obj.name}

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-from .network import ColorNetwork, ColorNetworkParams, get_or_build
+from ..color.network import ColorNetwork, ColorNetworkParams, get_or_build
 
 #: Parameters of :func:`small_network`.
 SMALL_PARAMS = ColorNetworkParams(grid_levels=8)
