@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from pathlib import Path
 
 import cv2
@@ -12,14 +13,16 @@ import pytest
 import yaml
 
 from thor2exp.config import build_params
+from thor2exp.data import uwis
 from thor2exp.errors import ConfigError
 from thor2exp.render import Renderer, TexturedMesh, procedural_objects
-from thor2exp.render import scenes as sc
 from thor2exp.render.scenes import (
     CameraParams,
     OcclusionLevels,
+    OcclusionTargetMissed,
     PlacementParams,
     SceneParams,
+    frame_complete,
     generate_frame,
     generate_scenes,
     plan_videos,
@@ -31,6 +34,7 @@ from thor2exp.render.scenes import (
     uwis_video_id,
     write_uwis_frame,
 )
+from thor2exp.render.mesh import transform_points
 from thor2exp.render.sensor import SensorParams
 
 REPO = Path(__file__).resolve().parents[1]
@@ -97,7 +101,6 @@ def test_video_ids_follow_the_spec_table():
 
 
 def test_video_ids_decode_with_the_uwis_reader():
-    uwis = pytest.importorskip("thor2exp.data.uwis")
     for e in ("warehouse", "lounge"):
         for light in (1, 2):
             for level in (1, 2, 3):
@@ -241,7 +244,7 @@ def test_generated_frames_honour_their_occlusion_level(scene_objects, level):
             assert fr.alone[k] == int((alone == 1).sum())
             assert (alone[fr.labels == k + 1] == 1).all()  # visible pixels are a subset of the alone silhouette
             # objects rest on the table and never interpenetrate it
-            zmin = sc.transform_points(p.pose, p.obj.mesh.vertices)[:, 2].min()
+            zmin = transform_points(p.pose, p.obj.mesh.vertices)[:, 2].min()
             assert abs(zmin) < 1e-9
         poses = fr.poses_yaml(lv)
         assert [e["label"] for e in poses.values()] == list(range(1, len(fr.placed) + 1))
@@ -251,7 +254,7 @@ def test_impossible_target_raises(scene_objects):
     params = small_params(occlusion=OcclusionLevels(none_min=1.0, low_min=0.999, floor=0.998),
                           placement=PlacementParams(n_objects=(3, 3), max_attempts=2, max_moves=1))
     plan = plan_videos(scene_objects, dataclasses.replace(params, levels=(3,)))[0]
-    with pytest.raises(sc.OcclusionTargetMissed, match="occlusion level 3"):
+    with pytest.raises(OcclusionTargetMissed, match="occlusion level 3"):
         generate_frame(plan.objects, params.environment(plan.environment), plan.light_params, 3, params,
                        np.random.default_rng(0))
 
@@ -306,7 +309,6 @@ def test_scene_folder_is_in_the_exact_uwis_layout(dataset, objects):
 
 
 def test_generated_folder_passes_the_uwis_reader(dataset):
-    uwis = pytest.importorskip("thor2exp.data.uwis")
     root, params, _ = dataset
     reader = uwis.UWISReader(root, strict=True)
     assert len(reader) == 4
@@ -324,7 +326,6 @@ def test_generated_folder_passes_the_uwis_reader(dataset):
 
 
 def test_duplicated_objects_read_back_as_their_base_class(objects, tmp_path):
-    uwis = pytest.importorskip("thor2exp.data.uwis")
     params = small_params(environments=("warehouse",), categories=("tools",), frames_per_video=1,
                           placement=PlacementParams(n_objects=(6, 6)))
     generate_scenes(objects, tmp_path / "dup", params, progress=False)
@@ -378,7 +379,7 @@ def test_frame_write_is_all_or_nothing(tmp_path, monkeypatch):
     depth = np.full((4, 6), 1000, np.uint16)
     labels = np.zeros((4, 6), np.uint8)
     calls = {"n": 0}
-    real = sc.os.replace
+    real = os.replace
 
     def flaky(src, dst):
         calls["n"] += 1
@@ -386,22 +387,21 @@ def test_frame_write_is_all_or_nothing(tmp_path, monkeypatch):
             raise OSError("disk full")
         real(src, dst)
 
-    monkeypatch.setattr(sc.os, "replace", flaky)
+    monkeypatch.setattr(os, "replace", flaky)
     with pytest.raises(OSError):
         write_uwis_frame(images, "000000", rgb, depth, labels, {"a": {"label": 1}})
-    assert not sc.frame_complete(images, "000000")
+    assert not frame_complete(images, "000000")
     assert not (images / "000000_poses.yaml").exists()  # poses.yaml goes last: no complete-looking frame
     assert not [p for p in images.iterdir() if p.name.endswith(".tmp")]  # temporaries cleaned up
-    monkeypatch.setattr(sc.os, "replace", real)
+    monkeypatch.setattr(os, "replace", real)
     write_uwis_frame(images, "000000", rgb, depth, labels, {"a": {"label": 1}})
-    assert sc.frame_complete(images, "000000")
+    assert frame_complete(images, "000000")
     with pytest.raises(ConfigError):
         write_uwis_frame(images, "000001", rgb, depth.astype(np.float32), labels, {})
 
 
 @pytest.mark.slow
 def test_full_size_scenes_pass_the_reader(objects, tmp_path):
-    uwis = pytest.importorskip("thor2exp.data.uwis")
     params = dataclasses.replace(SceneParams(), environments=("lounge",), lights=(2,), levels=(3,),
                                  categories=("food",), videos_per_condition=1, frames_per_video=2)
     s = generate_scenes(objects, tmp_path / "full", params, progress=False)

@@ -46,6 +46,16 @@ class Intrinsics:
         f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
         return cls(f, f, width / 2.0, height / 2.0, width, height)
 
+    def scaled(self, s: float) -> "Intrinsics":
+        """The same camera with the image resized by ``s``: width / height rounded (at least 1 pixel), focal
+        lengths scaled by the actual size ratios, the principal point mapped with the pixel-centre convention
+        (pixel centres at integer coordinates: c' = (c + 0.5) s' - 0.5). ``s == 1`` returns ``self``."""
+        if s == 1.0:
+            return self
+        w, h = max(int(round(self.width * s)), 1), max(int(round(self.height * s)), 1)
+        sx, sy = w / self.width, h / self.height
+        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, w, h)
+
     @property
     def matrix(self) -> np.ndarray:
         """3 x 3 camera matrix K."""

@@ -1,6 +1,6 @@
 """Reader of the synthetic view library written by ``thor2-render job=views`` (docs/FORMATS.md).
 
-Layout::
+Layout (names from :mod:`thor2exp.formats.views`)::
 
     <root>/library.json
     <root>/views/<object>/p<polar:03d>/a<azimuth:03d>_rgb.png     8-bit sRGB, 3 channels
@@ -30,15 +30,15 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..errors import ConfigError, DatasetError
+from ..formats import views as layout
+from ..formats.views import view_paths
 from ..hashing import file_manifest
 from .frames import FrameDecodeError
 from .imageio import read_depth_m, read_json, read_rgb
 from .viewsets import TRAINING_FLIPS, ViewSet, sample_keys, view_set
 
-__all__ = ["LIBRARY_FORMAT", "LIBRARY_VERSION", "LibraryObject", "SyntheticView", "SyntheticLibrary", "view_paths"]
+__all__ = ["LibraryObject", "SyntheticView", "SyntheticLibrary", "view_paths"]
 
-LIBRARY_FORMAT = "thor2exp.synthetic-views"
-LIBRARY_VERSION = 1
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 _CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
 
@@ -79,12 +79,6 @@ class SyntheticView:
     def mask(self) -> np.ndarray:
         """(H, W) bool object pixels (depth > 0)."""
         return self.depth_m > 0
-
-
-def view_paths(root: Path, obj: str, azimuth: int, polar: int) -> tuple[Path, Path]:
-    """(rgb, depth) paths of one view (docs/FORMATS.md naming)."""
-    d = Path(root) / "views" / obj / f"p{int(polar):03d}"
-    return d / f"a{int(azimuth):03d}_rgb.png", d / f"a{int(azimuth):03d}_depth.png"
 
 
 def _int_list(values: Any, key: str, path: Path) -> tuple[int, ...]:
@@ -130,7 +124,7 @@ class SyntheticLibrary:
         if not self.root.is_dir():
             raise DatasetError(self.root, "synthetic view library folder is missing; render one with "
                                           "`thor2-render job=views` or point `root` at it")
-        path = self.root / "library.json"
+        path = self.root / layout.LIBRARY_JSON
         if not path.is_file():
             raise DatasetError(path, "missing; expected the library manifest written by `thor2-render job=views` "
                                      "(docs/FORMATS.md)")
@@ -138,11 +132,11 @@ class SyntheticLibrary:
         if not isinstance(meta, dict):
             raise DatasetError(path, "expected a JSON object with format, version, camera, depth_scale, "
                                      "azimuths_deg, polars_deg, objects")
-        if meta.get("format") != LIBRARY_FORMAT:
-            raise DatasetError(path, f"`format` is {meta.get('format')!r}; expected {LIBRARY_FORMAT!r}")
-        if meta.get("version") != LIBRARY_VERSION:
+        if meta.get("format") != layout.FORMAT:
+            raise DatasetError(path, f"`format` is {meta.get('format')!r}; expected {layout.FORMAT!r}")
+        if meta.get("version") != layout.VERSION:
             raise DatasetError(path, f"`version` is {meta.get('version')!r}; this reader reads version "
-                                     f"{LIBRARY_VERSION}; re-render the library")
+                                     f"{layout.VERSION}; re-render the library")
         for key in ("camera", "depth_scale", "azimuths_deg", "polars_deg", "objects"):
             if key not in meta:
                 raise DatasetError(path, f"missing key `{key}`")
@@ -194,10 +188,10 @@ class SyntheticLibrary:
         self.objects: tuple[LibraryObject, ...] = tuple(out)
         self._by_name = {o.name: o for o in out}
         for o in out:
-            d = self.root / "views" / o.name
+            d = layout.object_dir(self.root, o.name)
             if not d.is_dir():
                 raise DatasetError(d, f"missing view folder of object {o.name!r}; re-run the render for it")
-            marker = d / "COMPLETE"
+            marker = d / layout.COMPLETE
             if not marker.is_file():
                 if self.require_complete:
                     raise DatasetError(marker, f"missing: the render of {o.name!r} did not finish; re-run "
@@ -293,10 +287,10 @@ class SyntheticLibrary:
     def manifest(self, objects: Sequence[str] | None = None, view_set: str | ViewSet = "all"
                  ) -> list[tuple[str, int, int]]:
         """(relative path, size, mtime_ns) of library.json, the COMPLETE markers and every selected view file."""
-        files = [self.root / "library.json"]
+        files = [self.root / layout.LIBRARY_JSON]
         keys = self.view_keys(view_set, objects)
         for name in dict.fromkeys(k[0] for k in keys):
-            marker = self.root / "views" / name / "COMPLETE"
+            marker = layout.object_dir(self.root, name) / layout.COMPLETE
             if marker.is_file():
                 files.append(marker)
         for name, a, b in keys:

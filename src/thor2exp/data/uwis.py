@@ -1,5 +1,6 @@
 """Reader of UW-IS Occluded (spec §6.1, §7) and of our generated cluttered scenes (same layout, docs/FORMATS.md).
 
+The layout, the §7 video table and the class lists live in :mod:`thor2exp.formats.uwis` (re-exported here).
 Layout (after the authors' ``reorganizeUWISOccluded.sh``)::
 
     <root>/dataset.yaml                       optional (our scenes): classes, intrinsics, generator, ...
@@ -30,7 +31,6 @@ from __future__ import annotations
 
 import re
 import threading
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -38,6 +38,10 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..errors import ConfigError, DatasetError, EmptyMask, ObjectSkip, UnknownClass
+from ..formats.uwis import (CATEGORIES, ENVIRONMENTS, LIGHTS, OCCLUSION_LEVELS, OCCLUSION_NAMES, UWIS_CLASSES,
+                            UWIS_NEVER_EVALUATED, UWIS_VIDEO_CELLS, UWIS_VIDEO_TABLE, VideoConditions, decode_video)
+from ..formats.uwis import DATASET_YAML_KEYS as _DATASET_YAML_KEYS
+from ..formats.uwis import FRAME_SUFFIXES as _SUFFIXES
 from .frames import ClassMap, Frame, FrameDecodeError, FrameReader, check_filter
 from .imageio import label_ids, read_depth_m, read_label_image, read_rgb, read_yaml
 
@@ -56,80 +60,6 @@ __all__ = [
     "select_videos",
     "UWISReader",
 ]
-
-#: The 17 evaluated classes; class id = index (spec §7, Appendix B).
-UWIS_CLASSES = (
-    "potted_meat_can", "screw_driver", "padlock", "mug", "tomato_soup", "mustard_bottle", "bowl", "foam_brick",
-    "scissors", "bleach_cleanser", "tennis_ball", "spoon", "pitcher_base", "clamp", "plate", "hammer", "gelatin_box",
-)
-#: Present in the scenes but never evaluated (spec §6.1).
-UWIS_NEVER_EVALUATED = ("ice_cream", "hot_sauce", "chips_can")
-ENVIRONMENTS = ("warehouse", "lounge")
-LIGHTS = (1, 2)
-OCCLUSION_LEVELS = (1, 2, 3)
-#: Occlusion ("separation") level -> the paper's name [I] (spec §7).
-OCCLUSION_NAMES = {1: "none", 2: "low", 3: "high"}
-CATEGORIES = ("kitchen", "food", "tools")
-
-#: Spec §7 table: (light, level) -> category -> (warehouse, warehouse, lounge, lounge) video ids. The scene
-#: generator (``thor2exp.render.scenes``) writes into exactly these ids.
-UWIS_VIDEO_CELLS: dict[tuple[int, int], dict[str, tuple[int, int, int, int]]] = {
-    (1, 1): {"kitchen": (41, 42, 176, 177), "food": (32, 33, 167, 168), "tools": (50, 51, 185, 186)},
-    (1, 2): {"kitchen": (44, 45, 179, 180), "food": (35, 36, 170, 171), "tools": (53, 54, 188, 189)},
-    (1, 3): {"kitchen": (46, 48, 182, 183), "food": (38, 39, 173, 174), "tools": (56, 57, 191, 192)},
-    (2, 1): {"kitchen": (68, 69, 203, 204), "food": (77, 78, 212, 213), "tools": (59, 60, 194, 195)},
-    (2, 2): {"kitchen": (71, 72, 206, 207), "food": (80, 81, 215, 216), "tools": (62, 63, 197, 198)},
-    (2, 3): {"kitchen": (74, 75, 209, 210), "food": (83, 84, 218, 219), "tools": (65, 66, 200, 201)},
-}
-
-
-@dataclass(frozen=True)
-class VideoConditions:
-    """Recording conditions of one UW-IS video (spec §7)."""
-
-    video: int
-    environment: str
-    light: int
-    occlusion: int
-    category: str
-
-    @property
-    def occlusion_name(self) -> str:
-        """``none`` / ``low`` / ``high`` (the paper's names for levels 1 / 2 / 3)."""
-        return OCCLUSION_NAMES[self.occlusion]
-
-    def tags(self) -> dict[str, Any]:
-        return {"video": self.video, "environment": self.environment, "light": self.light,
-                "occlusion_level": self.occlusion, "occlusion": self.occlusion_name, "category": self.category}
-
-
-def _environment_of(video: int) -> str:
-    return "warehouse" if video < 167 else "lounge"
-
-
-def _build_table() -> dict[int, VideoConditions]:
-    out: dict[int, VideoConditions] = {}
-    for (light, level), cells in UWIS_VIDEO_CELLS.items():
-        for category, ids in cells.items():
-            for vid in ids:
-                out[vid] = VideoConditions(vid, _environment_of(vid), light, level, category)
-    return dict(sorted(out.items()))
-
-
-#: Every evaluated video id (72) -> its conditions.
-UWIS_VIDEO_TABLE: dict[int, VideoConditions] = _build_table()
-
-
-def decode_video(video: int | str) -> VideoConditions:
-    """Conditions of UW-IS video ``video`` (an id of the spec §7 table); ConfigError for any other id."""
-    try:
-        vid = int(video)
-    except (TypeError, ValueError):
-        raise ConfigError(f"video id {video!r} is not an integer") from None
-    if vid not in UWIS_VIDEO_TABLE:
-        raise ConfigError(f"video id {vid} is not one of the 72 evaluated UW-IS videos (spec §7 table); "
-                          f"valid ids: {sorted(UWIS_VIDEO_TABLE)}")
-    return UWIS_VIDEO_TABLE[vid]
 
 
 def _norm_occlusions(values: Any) -> tuple[int, ...] | None:
@@ -190,11 +120,6 @@ class _Job:
         if self._err is not None:
             raise self._err
         return self._out
-
-
-_DATASET_YAML_KEYS = ("format", "version", "classes", "ignored_classes", "intrinsics", "depth_units_per_m",
-                      "generator", "videos")
-_SUFFIXES = ("rgb.png", "depth.png", "labels.png", "poses.yaml")
 
 
 class UWISReader(FrameReader):

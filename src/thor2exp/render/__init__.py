@@ -9,7 +9,10 @@ Public API (docs/render.md has a usage example):
   :func:`render_view_library` -> :class:`LibrarySummary`;
 * objects: :func:`procedural_objects`, :func:`write_object_set`, :class:`ObjectSetParams`, :func:`load_object_set`.
 
-(The cluttered-scene modules ``scenes``, ``sensor``, ``app``, ``contact`` build on this API.)
+(The cluttered-scene generator builds on this API: ``scenes`` (the dataset, its public entry point) with
+``scene_params``, ``backdrop``, ``arrangement``, ``scene_camera``, ``scene_frame``, ``uwis_writer`` and ``sensor``;
+``app`` and ``contact`` are the ``thor2-render`` app and its contact sheet. Layout names and tables come from
+:mod:`thor2exp.formats`.)
 """
 
 from .library import LibrarySummary, render_view_library

@@ -19,6 +19,8 @@ import numpy as np
 import yaml
 
 from ..errors import ConfigError
+from ..formats import uwis as uwis_layout
+from ..formats import views as views_layout
 
 __all__ = [
     "ContactSheetParams",
@@ -144,7 +146,7 @@ def _crop_box(mask: np.ndarray, grow: float = 1.6) -> tuple[int, int, int, int]:
 def view_rows(views_root: Path, n: int) -> list[tuple[str, list[np.ndarray]]]:
     """Up to ``n`` rows (RGB, depth) of the synthetic view library at ``views_root`` (one view per object)."""
     views_root = Path(views_root)
-    lib = views_root / "library.json"
+    lib = views_root / views_layout.LIBRARY_JSON
     if not lib.is_file():
         return []
     meta = json.loads(lib.read_text())
@@ -152,7 +154,7 @@ def view_rows(views_root: Path, n: int) -> list[tuple[str, list[np.ndarray]]]:
     names = [o["name"] for o in meta.get("objects", [])]
     rows = []
     for name in _spread(names, n):
-        d = views_root / "views" / name
+        d = views_layout.object_dir(views_root, name)
         polars = sorted(p for p in d.glob("p[0-9][0-9][0-9]") if p.is_dir()) if d.is_dir() else []
         if not polars:
             continue
@@ -176,10 +178,10 @@ def scene_rows(scenes_root: Path, n: int) -> list[tuple[str, list[np.ndarray]]]:
     """Up to ``n`` rows (RGB, depth, labels over RGB) of a UW-IS-layout scene folder (first frame per video)."""
     scenes_root = Path(scenes_root)
     meta = {}
-    ds = scenes_root / "dataset.yaml"
+    ds = scenes_root / uwis_layout.DATASET_YAML
     if ds.is_file():
         meta = yaml.safe_load(ds.read_text()) or {}
-    units = float(meta.get("depth_units_per_m", 1000))
+    units = float(meta.get("depth_units_per_m", uwis_layout.DEPTH_UNITS_PER_M))
     videos = sorted((d for d in scenes_root.iterdir() if d.is_dir() and d.name.isdigit()), key=lambda d: int(d.name)) \
         if scenes_root.is_dir() else []
     frames = []
@@ -191,9 +193,10 @@ def scene_rows(scenes_root: Path, n: int) -> list[tuple[str, list[np.ndarray]]]:
     for v, poses_p in _spread(frames, n):
         fid = poses_p.name.split("_", 1)[0]
         images = poses_p.parent
-        rgb = _read(images / f"{fid}_rgb.png", cv2.IMREAD_COLOR)
-        depth = _read(images / f"{fid}_depth.png")
-        labels = _read(images / f"{fid}_labels.png")
+        rgb_p, depth_p, labels_p, _ = uwis_layout.frame_files(images, fid)
+        rgb = _read(rgb_p, cv2.IMREAD_COLOR)
+        depth = _read(depth_p)
+        labels = _read(labels_p)
         if rgb is None or depth is None or labels is None:
             continue
         rgb = rgb[:, :, ::-1]

@@ -1,6 +1,6 @@
 """Render THOR's view sphere for a set of objects into the synthetic view library (docs/FORMATS.md).
 
-Layout (``<root>`` = ``out_root``)::
+Layout (``<root>`` = ``out_root``; names from :mod:`thor2exp.formats.views`)::
 
     library.json                                   global camera / sphere / lighting + the object list
     meshes/<object>/textured.{obj,mtl}, texture_map.png   in-memory (procedural) objects only
@@ -34,22 +34,19 @@ import numpy as np
 
 from ..config import params_to_dict
 from ..errors import ConfigError, DatasetError
+from ..formats import views as layout
+from ..formats.views import view_files
 from ..hashing import stable_hash
 from .mesh import ObjectSpec, atomic_write_bytes, load_textured_obj, mesh_files_hash, object_pose, write_textured_obj
 from .raycast import Renderer, RenderResult
 from .sphere import ViewSphereParams, sphere_camera, view_grid
 
 __all__ = [
-    "FORMAT",
-    "VERSION",
     "LibrarySummary",
     "render_view_library",
-    "view_paths",
     "encode_view",
 ]
 
-FORMAT = "thor2exp.synthetic-views"
-VERSION = 1
 _RENDER_STAGE_VERSION = 1  # bump when the renderer's output for identical inputs changes
 
 
@@ -73,12 +70,6 @@ class LibrarySummary:
     @property
     def views_per_second(self) -> float:
         return self.rendered / self.seconds if self.seconds > 0 else float("nan")
-
-
-def view_paths(object_dir: Path, polar: int, azimuth: int) -> tuple[Path, Path]:
-    """(rgb, depth) PNG paths of one view inside ``views/<object>/``."""
-    d = Path(object_dir) / f"p{int(polar):03d}"
-    return d / f"a{int(azimuth):03d}_rgb.png", d / f"a{int(azimuth):03d}_depth.png"
 
 
 def encode_view(result: RenderResult, depth_scale: int) -> tuple[bytes, bytes]:
@@ -148,7 +139,7 @@ def _render_views(task: _Task) -> int:
     light = p.lighting.to_light()
     n = 0
     for polar, az in task.views:
-        rgb_path, depth_path = view_paths(Path(task.object_dir), polar, az)
+        rgb_path, depth_path = view_files(task.object_dir, az, polar)
         if rgb_path.is_file() and depth_path.is_file():
             continue
         res = renderer.render(sphere_camera(az, polar, p.radius_m, K), light)
@@ -196,8 +187,8 @@ def _existing_library(path: Path) -> dict | None:
     except (OSError, json.JSONDecodeError) as e:
         raise DatasetError(path, f"unreadable library.json ({e}); delete it or render into another folder "
                                  "(thor2-render: views_root=<new folder>)") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise DatasetError(path, f"not a thor2exp view library (format != {FORMAT!r}); render into another "
+    if not isinstance(doc, dict) or doc.get("format") != layout.FORMAT:
+        raise DatasetError(path, f"not a thor2exp view library (format != {layout.FORMAT!r}); render into another "
                                  "folder (thor2-render: views_root=<new folder>)")
     return doc
 
@@ -205,7 +196,7 @@ def _existing_library(path: Path) -> dict | None:
 def _stale_cleanup(object_dir: Path) -> int:
     """Remove the rendered files of one object (only names this module writes). Returns the count."""
     n = 0
-    for f in ("COMPLETE", ".render_key"):
+    for f in (layout.COMPLETE, layout.RENDER_KEY):
         if (object_dir / f).is_file():
             (object_dir / f).unlink()
     for pdir in sorted(object_dir.glob("p[0-9][0-9][0-9]")):
@@ -260,7 +251,7 @@ def render_view_library(objects: Sequence[ObjectSpec], out_root: str | Path,
     if workers < 0 or chunk_views < 1:
         raise ConfigError("render_view_library: workers must be >= 0 and chunk_views >= 1")
     root.mkdir(parents=True, exist_ok=True)
-    lib_path = root / "library.json"
+    lib_path = root / layout.LIBRARY_JSON
     glob_block = _global_block(params)
     rkey = _render_key(params)
     old = _existing_library(lib_path)
@@ -286,7 +277,7 @@ def render_view_library(objects: Sequence[ObjectSpec], out_root: str | Path,
                         "hpr_deg": [float(x) for x in o.hpr], "scale": float(o.scale), "category": o.category})
         tasks_meta.append((o, obj_path, mkey, okey))
 
-    library = {"format": FORMAT, "version": VERSION, **glob_block, "objects": entries,
+    library = {"format": layout.FORMAT, "version": layout.VERSION, **glob_block, "objects": entries,
                "generator": {"render_key": rkey, "stage_version": _RENDER_STAGE_VERSION,
                              "params": params_to_dict(params)}}
     _write_if_changed(lib_path, json.dumps(library, indent=2, sort_keys=False) + "\n")
@@ -298,9 +289,9 @@ def render_view_library(objects: Sequence[ObjectSpec], out_root: str | Path,
     per_object: dict[str, dict] = {}
     total_missing = 0
     for idx, (o, obj_path, mkey, okey) in enumerate(tasks_meta):
-        odir = root / "views" / o.name
+        odir = layout.object_dir(root, o.name)
         odir.mkdir(parents=True, exist_ok=True)
-        key_file = odir / ".render_key"
+        key_file = odir / layout.RENDER_KEY
         stale = 0
         if key_file.is_file():
             try:
@@ -309,16 +300,16 @@ def render_view_library(objects: Sequence[ObjectSpec], out_root: str | Path,
                 have = None
             if have != okey:
                 stale = _stale_cleanup(odir)
-        elif (odir / "COMPLETE").is_file() or any(odir.glob("p[0-9][0-9][0-9]")):
+        elif (odir / layout.COMPLETE).is_file() or any(odir.glob("p[0-9][0-9][0-9]")):
             stale = _stale_cleanup(odir)  # files without a key: unknown provenance
         _write_if_changed(key_file, json.dumps({"object": o.name, "key": okey}, sort_keys=True) + "\n")
         missing = []
         for b, a in grid:
-            rp, dp = view_paths(odir, b, a)
+            rp, dp = view_files(odir, a, b)
             if not (rp.is_file() and dp.is_file()):
                 missing.append((b, a))
-        if missing and (odir / "COMPLETE").is_file():
-            (odir / "COMPLETE").unlink()
+        if missing and (odir / layout.COMPLETE).is_file():
+            (odir / layout.COMPLETE).unlink()
         per_object[o.name] = {"rendered": len(missing), "skipped": len(grid) - len(missing), "stale_removed": stale}
         total_missing += len(missing)
         for s in range(0, len(missing), chunk_views):
@@ -367,7 +358,7 @@ def render_view_library(objects: Sequence[ObjectSpec], out_root: str | Path,
     finally:
         bar.close()
     for idx, meta in enumerate(tasks_meta):
-        if not (root / "views" / meta[0].name / "COMPLETE").is_file():
+        if not (layout.object_dir(root, meta[0].name) / layout.COMPLETE).is_file():
             _write_complete(meta, root, grid)
     rendered = sum(v["rendered"] for v in per_object.values())
     return LibrarySummary(root, len(objects), len(grid) * len(objects), rendered,
@@ -384,10 +375,10 @@ def _write_if_changed(path: Path, text: str) -> None:
 
 def _write_complete(meta, root: Path, grid) -> None:
     o, _, mkey, okey = meta
-    odir = root / "views" / o.name
+    odir = layout.object_dir(root, o.name)
     for b, a in grid:
-        rp, dp = view_paths(odir, b, a)
+        rp, dp = view_files(odir, a, b)
         if not (rp.is_file() and dp.is_file()):
             raise DatasetError(rp, "a view is missing after rendering (was the folder modified meanwhile?)")
-    _write_if_changed(odir / "COMPLETE", json.dumps({"object": o.name, "n_views": len(grid), "key": okey,
+    _write_if_changed(odir / layout.COMPLETE, json.dumps({"object": o.name, "n_views": len(grid), "key": okey,
                                                       "mesh_sha256": mkey}, sort_keys=True) + "\n")
