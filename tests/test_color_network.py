@@ -11,14 +11,8 @@ import pytest
 from thor2exp.color import ColorNetwork, ColorNetworkParams, get_or_build
 from thor2exp.color.lab import hyab, index_rgb, lens, rgb_index, srgb_grid, srgb_to_lab
 from thor2exp.color.membership import MembershipModel, colour_sets, state_words
-from thor2exp.color.network import (
-    cluster_cover,
-    fit_cover,
-    make_nodes,
-    nerve_edges,
-    params_key,
-    similarity_matrix,
-)
+from thor2exp.color.mapper import cluster_cover, fit_cover, make_nodes, nerve_edges, similarity_matrix
+from thor2exp.color.params import params_key
 from thor2exp.color.search import max_nn_hyab
 from thor2exp.testing.color import SMALL_PARAMS, small_network
 from thor2exp.errors import ConfigError, DatasetError
@@ -103,7 +97,7 @@ def test_nodes_and_nerve_equal_kepler_mapper_map(grid_stage):
 def test_sparse_dbscan_equals_dense_on_a_cube(grid_stage):
     from sklearn.cluster import DBSCAN
 
-    from thor2exp.color.network import cluster_cube
+    from thor2exp.color.mapper import cluster_cube
 
     lab, eps = grid_stage["lab"], grid_stage["eps"]
     for cc in grid_stage["clusters"][:6]:

@@ -192,3 +192,12 @@ def srgb_grid(levels: int) -> np.ndarray:
     axis = np.round(np.linspace(0.0, 255.0, int(levels))).astype(np.uint8)
     r, g, b = np.meshgrid(axis, axis, axis, indexing="ij")
     return np.stack([r.ravel(), g.ravel(), b.ravel()], axis=1)
+
+
+def lab_to_srgb_uint8(lab: np.ndarray) -> np.ndarray:
+    """(N, 3) CIELAB (D65) -> (N, 3) uint8 sRGB, clipped to the gamut and rounded (for drawing)."""
+    colour = colour_science()
+    if lab.shape[0] == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    rgb = colour.XYZ_to_sRGB(colour.Lab_to_XYZ(np.asarray(lab, dtype=np.float64), d65_xy()))
+    return np.clip(np.rint(np.asarray(rgb) * 255.0), 0, 255).astype(np.uint8)

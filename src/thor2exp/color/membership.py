@@ -41,7 +41,8 @@ from .lab import N_SRGB, linear_to_lab, lens, rgb_index, srgb_float_decode, srgb
 from .search import nearest_hyab
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .network import ColorNetworkParams, Cover, CubeClusters, Nodes, Progress
+    from .mapper import Cover, CubeClusters, Nodes
+    from .params import ColorNetworkParams, Progress
 
 MAX_SETS = 1 << 16
 

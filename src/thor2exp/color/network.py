@@ -1,5 +1,9 @@
 """The Mapper colour network of THOR2 (paper §III-A; spec §8.1, A1–A9): regions, edges, Δ and a 256³ lookup.
 
+The network object: :class:`ColorNetwork` (build, save / load, queries) and :func:`get_or_build` (the cache).
+Parameters are in :mod:`thor2exp.color.params`, the Mapper build steps in :mod:`thor2exp.color.mapper`, the
+membership lookup in :mod:`thor2exp.color.membership`.
+
 Build steps (each a pure function of :class:`ColorNetworkParams`):
 
 1. Colours: the sRGB sub-grid ``round(linspace(0, 255, n))³`` (A1), CIELAB D65 (A2), lens (chroma, hue + ξ) (A3).
@@ -23,398 +27,30 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import shutil
 import tempfile
 import time
 import warnings
 import zipfile
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from ..config import params_to_dict
 from ..errors import ConfigError, DatasetError
-from ..hashing import stable_hash
 from ..runinfo import atomic_write_text
-from .lab import HUE_MODES, N_SRGB, d65_xy, hyab, lens, rgb_index, srgb_grid, srgb_to_lab
+from .lab import N_SRGB, hyab, lab_to_srgb_uint8, lens, rgb_index, srgb_grid, srgb_to_lab
+from .mapper import Cover, cluster_cover, cyclic_edges, fit_cover, make_nodes, nerve_edges, similarity_matrix
+from .params import ALGORITHM_VERSION, ColorNetworkParams, Progress, default_cache_dir, params_key
 
 log = logging.getLogger(__name__)
 
-#: Bump when the algorithm changes in a way that changes the artifact (part of the cache key).
-ALGORITHM_VERSION = 1
+#: ``format`` / ``format_version`` of the artifact's ``meta.json``.
 FORMAT = "thor2exp.colornet"
 FORMAT_VERSION = 1
-REDUNDANT_MODES = ("none", "duplicates", "subsets")
-EXTEND_RULES = ("core", "clustered")
 
-#: ``progress(stage, done, total)``: optional callback for long build steps.
-Progress = Callable[[str, int, int], None]
-
-
-@dataclass(frozen=True)
-class ColorNetworkParams:
-    """Parameters of the Mapper colour network. Defaults are THOR2's values and the spec's proposals.
-
-    grid_levels: sRGB levels per channel of the clustering sub-grid (spec A1; 32 -> 32,768 colours).
-    eps: DBSCAN radius in HyAB units; ``None`` = ``eps_factor`` × the grid's largest 1-NN HyAB spacing (A5),
-        which keeps every cube's slice of the gamut connected (≈ 6.06 for n = 32, ≈ 10.5 for n = 16).
-    eps_factor: the factor of the automatic eps (A5: 1.1).
-    min_samples: DBSCAN min_samples, counting the point itself (A5: 3, Kepler-Mapper's default). Kepler-Mapper
-        also skips cubes with fewer points than this.
-    n_cubes: intervals of the (chroma, hue) lens (THOR2: 3 and 8).
-    perc_overlap: gains g1, g2 of the cover (THOR2: 10 % and 25 %), each in [0, 1).
-    xi: hue offset ξ in radians (THOR2: π/8).
-    hue_mode: ``"atan2"`` ((atan2(b*, a*) + ξ) mod 2π, A3) or ``"arctan"`` (the paper's literal ξ + arctan(b*/a*)).
-    redundant: ``"duplicates"`` (remove nodes with identical member sets, kmapper), ``"subsets"`` (also remove
-        nodes whose members are a strict subset of another node's; their colours go to the smallest superset)
-        or ``"none"``.
-    cyclic_edges: add the A7 edges between the first and last hue intervals.
-    extend_rule: how a colour that is not a grid colour joins a cube's cluster (A8): ``"core"`` = the cluster of
-        its HyAB-nearest *core* grid colour of that cube, if within eps (DBSCAN's border-point rule);
-        ``"clustered"`` = the cluster of its nearest clustered (core or border) grid colour within eps.
-        Grid colours always keep exactly their Mapper clusters.
-    """
-
-    grid_levels: int = 32
-    eps: float | None = None
-    eps_factor: float = 1.1
-    min_samples: int = 3
-    n_cubes: tuple[int, int] = (3, 8)
-    perc_overlap: tuple[float, float] = (0.10, 0.25)
-    xi: float = math.pi / 8
-    hue_mode: str = "atan2"
-    redundant: str = "duplicates"
-    cyclic_edges: bool = True
-    extend_rule: str = "core"
-
-    def __post_init__(self) -> None:
-        def bad(name: str, why: str) -> ConfigError:
-            return ConfigError(f"colornet.{name}={getattr(self, name)!r}: {why}")
-
-        if isinstance(self.grid_levels, bool) or not isinstance(self.grid_levels, (int, np.integer)) \
-                or not 2 <= self.grid_levels <= 256:
-            raise bad("grid_levels", "must be an integer in [2, 256] (spec A1 default 32)")
-        if self.eps is not None and (not isinstance(self.eps, (int, float)) or isinstance(self.eps, bool)
-                                     or not math.isfinite(self.eps) or self.eps <= 0):
-            raise bad("eps", "must be a positive number (HyAB units) or null for the automatic value (spec A5)")
-        if not isinstance(self.eps_factor, (int, float)) or not math.isfinite(self.eps_factor) \
-                or self.eps_factor <= 0:
-            raise bad("eps_factor", "must be a positive number (spec A5 default 1.1)")
-        if isinstance(self.min_samples, bool) or not isinstance(self.min_samples, (int, np.integer)) \
-                or self.min_samples < 1:
-            raise bad("min_samples", "must be an integer >= 1 (spec A5 default 3)")
-        if len(self.n_cubes) != 2 or any(isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1
-                                         for n in self.n_cubes):
-            raise bad("n_cubes", "must be two integers >= 1: (chroma intervals, hue intervals), e.g. [3, 8]")
-        if len(self.perc_overlap) != 2 or any(not isinstance(g, (int, float)) or not 0 <= g < 1
-                                              for g in self.perc_overlap):
-            raise bad("perc_overlap", "must be two fractions in [0, 1), e.g. [0.10, 0.25]")
-        if not isinstance(self.xi, (int, float)) or not math.isfinite(self.xi):
-            raise bad("xi", "must be a finite angle in radians (THOR2: pi/8 = 0.39269908169872414)")
-        if self.hue_mode not in HUE_MODES:
-            raise bad("hue_mode", f"must be one of {list(HUE_MODES)}")
-        if self.redundant not in REDUNDANT_MODES:
-            raise bad("redundant", f"must be one of {list(REDUNDANT_MODES)}")
-        if not isinstance(self.cyclic_edges, bool):
-            raise bad("cyclic_edges", "must be true or false")
-        if self.extend_rule not in EXTEND_RULES:
-            raise bad("extend_rule", f"must be one of {list(EXTEND_RULES)}")
-
-
-def params_key(params: ColorNetworkParams) -> str:
-    """Cache / artifact key: a stable hash of the stage name, algorithm version and parameters."""
-    return stable_hash("colornet", ALGORITHM_VERSION, params)
-
-
-def default_cache_dir() -> Path:
-    """The default cache folder, ``outputs/colornet`` relative to the working directory."""
-    return Path("outputs") / "colornet"
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Build steps (pure functions)
-# --------------------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Cover:
-    """A fitted Kepler-Mapper cover of the 2-D lens (spec A4).
-
-    centers: (n_cubes_total, 2) float64 cube centres in kmapper order (chroma-major).
-    radius: (2,) float64 half-widths; a lens value v is in cube c iff ``centers[c] - radius <= v <= centers[c] +
-        radius`` in both dimensions (closed).
-    bounds: (2, 2) float64 [[min chroma, min hue], [max chroma, max hue]] of the lens over the grid.
-    grid_shape: (n_chroma, n_hue).
-    """
-
-    centers: np.ndarray
-    radius: np.ndarray
-    bounds: np.ndarray
-    grid_shape: tuple[int, int]
-
-    @property
-    def n_total(self) -> int:
-        return int(self.centers.shape[0])
-
-    def cube_index(self, c: int) -> tuple[int, int]:
-        """(chroma interval, hue interval) of cube ``c``."""
-        return divmod(int(c), self.grid_shape[1])
-
-    def interval_masks(self, lens_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 2) lens values -> ((n_chroma, N) bool, (n_hue, N) bool): membership in each closed interval.
-        Cube c = (i, j) contains a value iff both ``[0][i]`` and ``[1][j]`` hold (kmapper's rule)."""
-        lens_values = np.asarray(lens_values, dtype=np.float64)
-        lo = self.centers - self.radius
-        hi = self.centers + self.radius
-        nc, nh = self.grid_shape
-        ch = np.ascontiguousarray(lens_values[:, 0])
-        hu = np.ascontiguousarray(lens_values[:, 1])
-        in_c = np.stack([(ch >= lo[i * nh, 0]) & (ch <= hi[i * nh, 0]) for i in range(nc)])
-        in_h = np.stack([(hu >= lo[j, 1]) & (hu <= hi[j, 1]) for j in range(nh)])
-        return in_c, in_h
-
-    def contains(self, lens_values: np.ndarray) -> np.ndarray:
-        """(N, 2) lens values -> (N, n_cubes_total) bool cube membership (kmapper ``transform_single`` rule)."""
-        in_c, in_h = self.interval_masks(lens_values)
-        nc, nh = self.grid_shape
-        return (in_c[:, None, :] & in_h[None, :, :]).reshape(nc * nh, -1).T
-
-
-def fit_cover(grid_lens: np.ndarray, params: ColorNetworkParams) -> Cover:
-    """Fit kmapper's ``Cover(n_cubes, perc_overlap)`` on the (N, 2) grid lens (spec A4); bounds = lens min/max."""
-    from kmapper import Cover as KmCover
-
-    km = KmCover(n_cubes=list(params.n_cubes), perc_overlap=list(params.perc_overlap))
-    ids = np.arange(grid_lens.shape[0], dtype=np.float64)
-    centers = np.asarray(km.fit(np.c_[ids, grid_lens]), dtype=np.float64)
-    bounds = np.stack([np.asarray(km.bounds_[0], dtype=np.float64), np.asarray(km.bounds_[1], dtype=np.float64)])
-    cover = Cover(centers=centers, radius=np.asarray(km.radius_, dtype=np.float64), bounds=bounds,
-                  grid_shape=(int(params.n_cubes[0]), int(params.n_cubes[1])))
-    # the per-dimension factorisation in Cover.contains relies on kmapper's product order; check it
-    nc, nh = cover.grid_shape
-    cc = centers.reshape(nc, nh, 2)
-    if not (np.all(cc[:, :, 0] == cc[:, :1, 0]) and np.all(cc[:, :, 1] == cc[:1, :, 1])):
-        raise RuntimeError("kmapper Cover centres are not in chroma-major product order; update fit_cover")
-    return cover
-
-
-@dataclass(frozen=True)
-class CubeClusters:
-    """DBSCAN result of one cube. ``points``: (m,) grid indices in the cube (ascending); ``labels``: (m,) int
-    DBSCAN labels (-1 noise; all -1 when the cube had fewer than min_samples points); ``core``: (m,) bool."""
-
-    points: np.ndarray
-    labels: np.ndarray
-    core: np.ndarray
-
-
-def cluster_cube(lab: np.ndarray, eps: float, min_samples: int) -> tuple[np.ndarray, np.ndarray]:
-    """DBSCAN with the exact HyAB metric on (m, 3) CIELAB points (spec A5).
-
-    The HyAB matrix is passed to sklearn as a sparse precomputed graph holding exactly the pairs with
-    HyAB <= eps (found by a Euclidean radius search, valid since Euclidean <= HyAB); DBSCAN's result depends
-    only on those neighbourhoods, so it equals DBSCAN on the dense HyAB matrix. Returns (labels (m,) intp,
-    core (m,) bool).
-    """
-    import scipy.sparse as sp
-    from sklearn.cluster import DBSCAN
-    from sklearn.neighbors import sort_graph_by_row_values
-
-    from .search import hyab_radius_pairs
-
-    m = lab.shape[0]
-    i, j, d = hyab_radius_pairs(lab, eps)
-    rows = np.concatenate([i, j])
-    cols = np.concatenate([j, i])
-    graph = sp.csr_matrix((np.concatenate([d, d]), (rows, cols)), shape=(m, m))
-    graph = sort_graph_by_row_values(graph, warn_when_not_sorted=False)
-    db = DBSCAN(eps=eps, min_samples=min_samples, metric="precomputed").fit(graph)
-    core = np.zeros(m, dtype=bool)
-    core[db.core_sample_indices_] = True
-    return db.labels_.astype(np.intp), core
-
-
-def cluster_cover(grid_lab: np.ndarray, in_cube: np.ndarray, eps: float, min_samples: int,
-                  progress: Progress | None = None) -> list[CubeClusters]:
-    """Run :func:`cluster_cube` on every cube (kmapper: cubes with < min_samples points are not clustered)."""
-    out = []
-    n_total = in_cube.shape[1]
-    for c in range(n_total):
-        pts = np.flatnonzero(in_cube[:, c])
-        if pts.size >= min_samples and pts.size > 0:
-            labels, core = cluster_cube(grid_lab[pts], eps, min_samples)
-        else:
-            labels, core = np.full(pts.size, -1, dtype=np.intp), np.zeros(pts.size, dtype=bool)
-        out.append(CubeClusters(points=pts, labels=labels, core=core))
-        if progress is not None:
-            progress("cluster", c + 1, n_total)
-    return out
-
-
-@dataclass(frozen=True)
-class Nodes:
-    """Final vertices of the network.
-
-    members: list of n_c (k,) intp arrays of grid indices (ascending).
-    cubes: (n_c, n_cubes_total) bool, the cubes whose clusters produced the node (several after merging).
-    raw_to_node: (n_raw,) intp final node per raw DBSCAN cluster (raw order = cube, then label).
-    raw_cube, raw_label: (n_raw,) intp.
-    """
-
-    members: list[np.ndarray]
-    cubes: np.ndarray
-    raw_to_node: np.ndarray
-    raw_cube: np.ndarray
-    raw_label: np.ndarray
-
-
-def make_nodes(clusters: list[CubeClusters], n_grid: int, redundant: str) -> Nodes:
-    """Collect DBSCAN clusters as raw nodes and remove redundant ones (spec A6). Node order: first occurrence."""
-    raw_members, raw_cube, raw_label = [], [], []
-    for c, cc in enumerate(clusters):
-        for lab_ in np.unique(cc.labels[cc.labels >= 0]):
-            raw_members.append(cc.points[cc.labels == lab_])
-            raw_cube.append(c)
-            raw_label.append(int(lab_))
-    n_raw = len(raw_members)
-    raw_to_node = np.full(n_raw, -1, dtype=np.intp)
-    members: list[np.ndarray] = []
-    if redundant == "none":
-        members = list(raw_members)
-        raw_to_node[:] = np.arange(n_raw)
-    else:
-        seen: dict[bytes, int] = {}
-        for r, mem in enumerate(raw_members):
-            key = mem.astype(np.int64).tobytes()
-            if key not in seen:
-                seen[key] = len(members)
-                members.append(mem)
-            raw_to_node[r] = seen[key]
-    if redundant == "subsets" and members:
-        inc = _incidence(members, n_grid)
-        sizes = np.array([m.size for m in members])
-        overlap = (inc @ inc.T).tocoo()
-        # i is a strict subset of j iff |i ∩ j| == |i| < |j|
-        sub = (overlap.data == sizes[overlap.row]) & (sizes[overlap.col] > sizes[overlap.row])
-        parent = np.full(len(members), -1, dtype=np.intp)
-        for i_, j_ in sorted(zip(overlap.row[sub], overlap.col[sub]), key=lambda t: (t[0], sizes[t[1]], t[1])):
-            if parent[i_] < 0:
-                parent[i_] = j_  # the smallest superset (ties: lowest index)
-        # follow chains to a maximal node
-        root = np.arange(len(members))
-        for i_ in range(len(members)):
-            r_ = i_
-            while parent[r_] >= 0:
-                r_ = parent[r_]
-            root[i_] = r_
-        keep = np.flatnonzero(parent < 0)
-        new_id = np.full(len(members), -1, dtype=np.intp)
-        new_id[keep] = np.arange(keep.size)
-        members = [members[k] for k in keep]
-        raw_to_node = new_id[root[raw_to_node]]
-    n_c = len(members)
-    cubes = np.zeros((n_c, len(clusters)), dtype=bool)
-    cubes[raw_to_node, np.asarray(raw_cube, dtype=np.intp)] = True
-    return Nodes(members=members, cubes=cubes, raw_to_node=raw_to_node,
-                 raw_cube=np.asarray(raw_cube, dtype=np.intp), raw_label=np.asarray(raw_label, dtype=np.intp))
-
-
-def _incidence(members: list[np.ndarray], n_grid: int):
-    import scipy.sparse as sp
-
-    rows = np.concatenate([np.full(m.size, i, dtype=np.intp) for i, m in enumerate(members)]) if members \
-        else np.zeros(0, dtype=np.intp)
-    cols = np.concatenate(members) if members else np.zeros(0, dtype=np.intp)
-    return sp.csr_matrix((np.ones(rows.size, dtype=np.int32), (rows, cols)), shape=(len(members), n_grid))
-
-
-def nerve_edges(members: list[np.ndarray], n_grid: int) -> np.ndarray:
-    """1-skeleton of the nerve: (n_e, 2) intp pairs (u < v) of nodes sharing >= 1 grid colour, sorted."""
-    if len(members) < 2:
-        return np.zeros((0, 2), dtype=np.intp)
-    inc = _incidence(members, n_grid)
-    co = (inc @ inc.T).tocoo()
-    sel = co.row < co.col
-    e = np.stack([co.row[sel], co.col[sel]], axis=1).astype(np.intp)
-    return e[np.lexsort((e[:, 1], e[:, 0]))] if e.size else np.zeros((0, 2), dtype=np.intp)
-
-
-def cyclic_edges(nodes: Nodes, grid_lab: np.ndarray, cover: Cover, eps: float,
-                 existing: np.ndarray) -> np.ndarray:
-    """Spec A7: edges u–v with u from the first and v from the last hue interval, chroma intervals differing by
-    <= 1, and min HyAB between their member colours <= eps; excluding pairs already in ``existing``.
-    Returns (n, 2) intp (u < v), sorted."""
-    from scipy.spatial import cKDTree
-
-    from .search import nearest_hyab
-
-    nc, nh = cover.grid_shape
-    if nh < 2:
-        return np.zeros((0, 2), dtype=np.intp)
-    have = {(int(a), int(b)) for a, b in existing}
-    cube_c = np.arange(cover.n_total) // nh
-    cube_h = np.arange(cover.n_total) % nh
-    first = [u for u in range(len(nodes.members)) if nodes.cubes[u, cube_h == 0].any()]
-    last = [v for v in range(len(nodes.members)) if nodes.cubes[v, cube_h == nh - 1].any()]
-    trees: dict[int, cKDTree] = {}
-    out = set()
-    for u in first:
-        cu = set(cube_c[nodes.cubes[u] & (cube_h == 0)].tolist())
-        for v in last:
-            if u == v:
-                continue
-            a, b = min(u, v), max(u, v)
-            if (a, b) in have or (a, b) in out:
-                continue
-            cv = set(cube_c[nodes.cubes[v] & (cube_h == nh - 1)].tolist())
-            if not any(abs(x - y) <= 1 for x in cu for y in cv):
-                continue
-            if v not in trees:
-                trees[v] = cKDTree(grid_lab[nodes.members[v]])
-            d, _ = nearest_hyab(grid_lab[nodes.members[v]], grid_lab[nodes.members[u]], max_dist=eps,
-                                tree=trees[v])
-            if np.isfinite(d).any():
-                out.add((a, b))
-    e = np.array(sorted(out), dtype=np.intp).reshape(-1, 2)
-    return e
-
-
-def similarity_matrix(n_c: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Δ (THOR2 eq. 3, spec A9): δ_ij = 1 / (1 + l_ij), l_ij = minimum path weight (Dijkstra), 0 when i and j
-    are disconnected, δ_ii = 1. ``edges``: (n_e, 2), ``weights``: (n_e,) >= 0. Returns (n_c, n_c) float64,
-    exactly symmetric."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import shortest_path
-
-    if n_c == 0:
-        return np.zeros((0, 0), dtype=np.float64)
-    w = sp.csr_matrix((np.asarray(weights, dtype=np.float64), (edges[:, 0], edges[:, 1])), shape=(n_c, n_c))
-    dist = shortest_path(w, method="D", directed=False)
-    dist = np.minimum(dist, dist.T)  # exact symmetry regardless of summation order
-    with np.errstate(divide="ignore"):
-        delta = np.where(np.isfinite(dist), 1.0 / (1.0 + dist), 0.0)
-    np.fill_diagonal(delta, 1.0)
-    return delta
-
-
-def lab_to_srgb_uint8(lab: np.ndarray) -> np.ndarray:
-    """(N, 3) CIELAB (D65) -> (N, 3) uint8 sRGB, clipped to the gamut and rounded (for drawing)."""
-    from .lab import colour_science
-
-    colour = colour_science()
-    if lab.shape[0] == 0:
-        return np.zeros((0, 3), dtype=np.uint8)
-    rgb = colour.XYZ_to_sRGB(colour.Lab_to_XYZ(np.asarray(lab, dtype=np.float64), d65_xy()))
-    return np.clip(np.rint(np.asarray(rgb) * 255.0), 0, 255).astype(np.uint8)
-
-
-# --------------------------------------------------------------------------------------------------------------
-# The network object
-# --------------------------------------------------------------------------------------------------------------
 
 _ARRAYS = ("eps", "cover_centers", "cover_radius", "cover_bounds", "node_ptr", "node_members", "node_cubes",
            "mean_lab", "mean_rgb", "edges", "edge_kind", "edge_weight", "delta", "lut", "set_table")
@@ -730,6 +366,5 @@ def get_or_build(params: ColorNetworkParams | None = None, cache_dir: str | os.P
     return net
 
 
-__all__ = ["ColorNetwork", "ColorNetworkParams", "Cover", "default_cache_dir", "get_or_build", "params_key",
-           "fit_cover", "cluster_cube", "make_nodes", "nerve_edges", "cyclic_edges", "similarity_matrix",
-           "lab_to_srgb_uint8"]
+# ColorNetworkParams / params_key / default_cache_dir / Progress are defined in .params and re-exported here.
+__all__ = ["ColorNetwork", "ColorNetworkParams", "Progress", "default_cache_dir", "get_or_build", "params_key"]
