@@ -1,4 +1,10 @@
-"""Shared fixtures. Tests are hermetic: no network, outputs under tmp_path, data fabricated by the tests."""
+"""Shared fixtures. Tests are hermetic: no network, outputs under tmp_path, data fabricated by the tests.
+
+The real scanned meshes live in the shared assets folder beside the checkout (``<repo>/../shared``); set
+``THOR2EXP_SHARED`` to use another copy. Tests that need them skip where it is absent, except when
+``THOR2EXP_REQUIRE_SHARED=1`` or ``CI=true`` (``.ci/run`` sets the former): there a missing folder fails them, so
+CI never passes with the real-mesh tests silently skipped.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +15,23 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_MESHES = REPO.parent / "shared" / "assets" / "meshes"
+DEFAULT_SHARED = REPO.parent / "shared"
+
+
+def shared_root() -> Path:
+    """The shared assets folder: ``$THOR2EXP_SHARED`` when set, else ``<repo>/../shared``."""
+    env = os.environ.get("THOR2EXP_SHARED", "").strip()
+    return Path(env).expanduser() if env else DEFAULT_SHARED
+
+
+def shared_required() -> bool:
+    """True where missing shared assets must fail the tests that need them instead of skipping them."""
+    truthy = ("1", "true", "yes")
+    return (os.environ.get("THOR2EXP_REQUIRE_SHARED", "").strip().lower() in truthy
+            or os.environ.get("CI", "").strip().lower() in truthy)
+
+
+SHARED_MESHES = shared_root() / "assets" / "meshes"
 
 
 def shared_dir() -> Path:
@@ -43,9 +65,14 @@ def rng() -> np.random.Generator:
 
 @pytest.fixture
 def shared_meshes() -> Path:
-    """The real scanned textured meshes beside the checkout; tests using them skip when absent."""
+    """The real scanned textured meshes (``<shared>/assets/meshes/*/textured.obj``); skip, or fail under CI, when
+    absent."""
     if not SHARED_MESHES.is_dir() or not any(SHARED_MESHES.glob("*/textured.obj")):
-        pytest.skip(f"shared meshes not found at {SHARED_MESHES}")
+        msg = (f"shared meshes not found at {SHARED_MESHES}; set THOR2EXP_SHARED to the folder holding "
+               f"assets/meshes/<name>/textured.obj (default: {DEFAULT_SHARED})")
+        if shared_required():
+            pytest.fail(msg + " (required here: THOR2EXP_REQUIRE_SHARED / CI is set)", pytrace=False)
+        pytest.skip(msg)
     return SHARED_MESHES
 
 

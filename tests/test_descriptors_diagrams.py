@@ -92,7 +92,8 @@ def test_ph0_two_separated_clusters():
 
 
 def test_ph0_matches_gudhi_rips(rng):
-    gudhi = pytest.importorskip("gudhi")
+    import gudhi
+
     for n in (2, 5, 30, 120):
         xy = np.round(rng.uniform(0, 0.5, (n, 2)), 2)
         ours = ph0_diagram(xy)[:, 1]

@@ -23,7 +23,6 @@ def test_golden_values_of_the_reference():
 
 
 def test_golden_values_equal_persim():
-    pytest.importorskip("persim")
     ours = persistence_images([GOLDEN], ImageGrid())
     ref = persistence_images([GOLDEN], ImageGrid(backend="persim"))
     assert abs(ref.sum() - 0.3131692221196001) < 1e-12
@@ -46,7 +45,6 @@ def _thor_style_diagrams(rng, n_diagrams):
 
 
 def test_agreement_with_persim_on_random_thor_style_diagrams(rng):
-    pytest.importorskip("persim")
     dgms = _thor_style_diagrams(rng, 25)
     ours = persistence_images(dgms, ImageGrid())
     ref = persistence_images(dgms, ImageGrid(backend="persim"))
@@ -58,7 +56,6 @@ def test_agreement_with_persim_on_random_thor_style_diagrams(rng):
     (dict(birth_range=(0.0, 0.77), pers_range=(0.0, 0.5), pixel=0.025, variance=0.0004), (31, 20)),  # padded
 ])
 def test_agreement_with_persim_on_generic_diagrams(rng, grid, shape):
-    pytest.importorskip("persim")
     dgms = []
     for _ in range(10):
         b = rng.uniform(-0.05, 0.8, 12)
@@ -75,7 +72,6 @@ def test_gudhi_backend_agreement_is_approximate(rng):
     Measured on 94 slices of random boxes (docs/DEVIATIONS.md): correlation ≥ 0.996, max |diff|
     ≤ 13.4 % of the image maximum, total mass within 0.13 %. The thresholds below leave margin.
     """
-    pytest.importorskip("gudhi")
     dgms = _thor_style_diagrams(rng, 15)
     ours = persistence_images(dgms, ImageGrid())
     gud = persistence_images(dgms, ImageGrid(backend="gudhi"))

@@ -95,7 +95,6 @@ def test_skips_are_typed(rng):
 
 
 def test_persim_backend_through_the_fused_path(rng):
-    pytest.importorskip("persim")
     p = aligned_cloud(rng, 600, (0.7, 0.3, 0.3))
     a = compute_descriptors(p, None, None, DescriptorParams(), test_time=True)
     b = compute_descriptors(p, None, None, DescriptorParams(image=ImageGrid(backend="persim")), test_time=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import open3d as o3d
 import pytest
 
 from thor2exp.errors import ConfigError, DegenerateFlow
@@ -22,7 +23,6 @@ from thor2exp.geometry import (
 )
 from thor2exp.testing.geometry import box_surface
 
-o3d = pytest.importorskip("open3d")
 
 
 def test_cmp2():

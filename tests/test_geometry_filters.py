@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import open3d as o3d
 import pytest
 from hypothesis import given, settings, strategies as st
 
 from thor2exp.errors import ConfigError
 from thor2exp.geometry import radius_counts_exact, radius_outlier_mask, voxel_down_sample, voxel_indices
 
-o3d = pytest.importorskip("open3d")
 
 
 def _o3d_cloud(points, colors=None):

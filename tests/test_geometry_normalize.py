@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import open3d as o3d
 import pytest
 from hypothesis import given, settings, strategies as st
 
@@ -29,7 +30,6 @@ from thor2exp.geometry import (
 )
 from thor2exp.testing.geometry import box_surface, random_rotation
 
-o3d = pytest.importorskip("open3d")
 
 
 def _posed_box(rng, extent, step=0.006, distance=1.0):

@@ -206,7 +206,14 @@ def test_shared_meshes_load_like_open3d_and_render(shared_meshes):
 def test_shared_meshes_manifest_in_conf(shared_meshes):
     from pathlib import Path
 
+    from conftest import DEFAULT_SHARED
+
     man = Path(__file__).resolve().parents[1] / "conf" / "render" / "manifests" / "shared_meshes.yaml"
     specs = load_mesh_manifest(man)
-    assert {s.path.resolve() for s in specs} <= {p.resolve() for p in shared_meshes.glob("*/textured.obj")}
-    assert all(s.path.is_file() for s in specs)
+    # the manifest points at the default location (<repo>/../shared); compare mesh folders by name so that a
+    # THOR2EXP_SHARED copy elsewhere is checked too
+    have = {p.relative_to(shared_meshes) for p in shared_meshes.glob("*/textured.obj")}
+    assert specs and {s.path.relative_to(s.path.parents[1]) for s in specs} <= have
+    if shared_meshes.resolve() == (DEFAULT_SHARED / "assets" / "meshes").resolve():
+        assert {s.path.resolve() for s in specs} <= {p.resolve() for p in shared_meshes.glob("*/textured.obj")}
+        assert all(s.path.is_file() for s in specs)

@@ -1,0 +1,212 @@
+"""The code layout rules of docs/ARCHITECTURE.md, checked on the source: one-way imports, no private names across
+modules, one home per on-disk format, test helpers in ``thor2exp.testing`` only, and no silently skipped tests."""
+
+from __future__ import annotations
+
+import ast
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from thor2exp.camera import Intrinsics
+
+REPO = Path(__file__).resolve().parents[1]
+SRC = REPO / "src" / "thor2exp"
+MODULES = sorted(SRC.rglob("*.py"))
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(SRC.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _absolute(path: Path, node: ast.ImportFrom) -> str:
+    """The absolute module an ``ImportFrom`` reads from (relative imports resolved against ``path``)."""
+    if node.level == 0:
+        return node.module or ""
+    package = _module_name(path).split(".")
+    if path.name != "__init__.py":
+        package = package[:-1]
+    base = package[:len(package) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def _imports(path: Path) -> list[tuple[str, list[str], int]]:
+    """(absolute module, imported names, line) of every import of ``path``, wherever it sits (lazy ones too)."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [(a.name, [], node.lineno) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            out.append((_absolute(path, node), [a.name for a in node.names], node.lineno))
+    return out
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def test_the_import_walker_sees_relative_lazy_and_private_imports(tmp_path):
+    """The checks below rely on _imports; a failure here means they would pass vacuously."""
+    p = SRC / "geometry" / "cloud.py"
+    mods = {m for m, _, _ in _imports(p)}
+    assert {"thor2exp.camera", "thor2exp.geometry.checks", "numpy"} <= mods
+    fake = SRC / "render" / "fake.py"  # only its location matters for resolving relative imports
+    node = ast.parse("from ..data.uwis import _x").body[0]
+    assert _absolute(fake, node) == "thor2exp.data.uwis"
+
+
+def test_the_library_never_imports_tests_benchmarks_or_the_testing_package():
+    bad = []
+    for p in MODULES:
+        inside_testing = _module_name(p).startswith("thor2exp.testing")
+        for mod, _, line in _imports(p):
+            top = mod.split(".")[0]
+            if top in ("tests", "benchmarks", "scripts", "conftest", "fabricate") or \
+                    (mod.startswith("thor2exp.testing") and not inside_testing):
+                bad.append(f"{p.relative_to(REPO)}:{line} imports {mod}")
+    assert not bad, bad
+
+
+def test_test_helpers_live_in_thor2exp_testing_only():
+    stray = [str(p.relative_to(REPO)) for p in MODULES if p.name == "testing.py" or
+             (p.stem.startswith("test") and "testing" not in p.parts)]
+    assert not stray, f"test helpers outside thor2exp/testing/: {stray}"
+    assert (SRC / "testing" / "__init__.py").is_file()
+
+
+def test_no_private_names_cross_module_boundaries():
+    """No ``from m import _x``, no import of a ``_module``, no ``Imported._x`` attribute use in the library."""
+    bad = []
+    for p in MODULES:
+        tree = ast.parse(p.read_text())
+        imported: set[str] = set()
+        for mod, names, line in _imports(p):
+            if not mod.startswith("thor2exp"):
+                continue
+            if any(_private(part) for part in mod.split(".")):
+                bad.append(f"{p.relative_to(REPO)}:{line} imports the private module {mod}")
+            for n in names:
+                if _private(n):
+                    bad.append(f"{p.relative_to(REPO)}:{line} imports the private name {mod}.{n}")
+                imported.add(n)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and \
+                    node.value.id in imported and _private(node.attr):
+                bad.append(f"{p.relative_to(REPO)}:{node.lineno} uses {node.value.id}.{node.attr}")
+    assert not bad, bad
+
+
+def test_render_and_data_are_independent_and_formats_depend_on_nothing():
+    """Writers (render) and readers (data) meet only in thor2exp.formats, which needs nothing but errors."""
+    for p in MODULES:
+        name = _module_name(p)
+        for mod, _, line in _imports(p):
+            where = f"{p.relative_to(REPO)}:{line} imports {mod}"
+            if name.startswith("thor2exp.render"):
+                assert not mod.startswith("thor2exp.data"), where
+            if name.startswith("thor2exp.data"):
+                assert not mod.startswith("thor2exp.render"), where
+            if name.startswith("thor2exp.formats") and mod.startswith("thor2exp"):
+                assert mod.startswith(("thor2exp.formats", "thor2exp.errors")), where
+
+
+def _definitions(kind: type, name: str) -> list[str]:
+    out = []
+    for p in MODULES:
+        for node in ast.walk(ast.parse(p.read_text())):
+            if kind is ast.FunctionDef and isinstance(node, ast.FunctionDef) and node.name == name:
+                out.append(str(p.relative_to(SRC)))
+            if kind is ast.Assign and isinstance(node, (ast.Assign, ast.AnnAssign)):
+                targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                if any(isinstance(t, ast.Name) and t.id == name for t in targets):
+                    out.append(str(p.relative_to(SRC)))
+    return out
+
+
+@pytest.mark.parametrize("kind, name, home", [
+    (ast.FunctionDef, "view_paths", "formats/views.py"),
+    (ast.FunctionDef, "view_files", "formats/views.py"),
+    (ast.FunctionDef, "decode_video", "formats/uwis.py"),
+    (ast.FunctionDef, "uwis_video_id", "formats/uwis.py"),
+    (ast.Assign, "UWIS_VIDEO_CELLS", "formats/uwis.py"),
+    (ast.Assign, "UWIS_CLASSES", "formats/uwis.py"),
+    (ast.Assign, "OCCLUSION_NAMES", "formats/uwis.py"),
+    (ast.Assign, "FRAME_SUFFIXES", "formats/uwis.py"),
+    (ast.FunctionDef, "scaled", "camera.py"),
+])
+def test_one_home_per_format_table_and_helper(kind, name, home):
+    assert _definitions(kind, name) == [home]
+
+
+def test_the_image_scaling_formula_exists_once():
+    """The pixel-centre mapping of the principal point, (c + 0.5) * s - 0.5, is written in one place."""
+    formula = re.compile(r"\bc[xy] \+ 0\.5\) \* \w+ - 0\.5")
+    hits = [str(p.relative_to(SRC)) for p in MODULES for _ in formula.finditer(p.read_text())]
+    assert hits == ["camera.py", "camera.py"]  # cx and cy
+
+
+def test_intrinsics_scaled_keeps_pixel_centres():
+    from thor2exp.render.scenes import scene_intrinsics
+
+    K = Intrinsics.uwis()
+    assert K.scaled(1.0) is K
+    k4 = K.scaled(0.25)
+    assert (k4.width, k4.height) == (320, 180)
+    assert k4.fx == K.fx * 0.25 and k4.cy == (K.cy + 0.5) * 0.25 - 0.5
+    centred = Intrinsics(100, 100, 63.5, 35.5, 128, 72).scaled(0.5)  # principal point at the image centre ...
+    assert (centred.cx, centred.cy) == (31.5, 17.5) and (centred.width, centred.height) == (64, 36)  # ... stays
+    assert scene_intrinsics(0.25) == k4 and scene_intrinsics(1.0) == K
+    tiny = Intrinsics(10, 10, 1.5, 1.5, 4, 4).scaled(0.01)
+    assert (tiny.width, tiny.height) == (1, 1)  # never a zero-size image
+
+
+def test_no_test_skips_on_an_installed_dependency():
+    """Every import of the tests is a declared dependency: an import failure must fail, not skip."""
+    bad = []
+    for p in sorted((REPO / "tests").glob("*.py")):
+        if p.name == Path(__file__).name:
+            continue
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.Attribute) and node.attr == "importorskip":
+                bad.append(f"{p.name}:{node.lineno}")
+    assert not bad, bad
+
+
+_NEEDS_MESHES = """
+def test_uses_meshes(shared_meshes):
+    assert shared_meshes.is_dir()
+"""
+
+
+def _run_pytest(tmp_path: Path, **env: str) -> subprocess.CompletedProcess:
+    (tmp_path / "conftest.py").write_text((REPO / "tests" / "conftest.py").read_text())
+    (tmp_path / "test_needs_meshes.py").write_text(_NEEDS_MESHES)
+    clean = {k: v for k, v in os.environ.items() if k not in ("CI", "THOR2EXP_REQUIRE_SHARED", "THOR2EXP_SHARED")}
+    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", str(tmp_path)],
+                          cwd=tmp_path, env={**clean, **env}, capture_output=True, text=True, timeout=120)
+
+
+def test_shared_meshes_skip_locally_but_fail_where_required(tmp_path):
+    missing = str(tmp_path / "no_shared_here")
+    r = _run_pytest(tmp_path, THOR2EXP_SHARED=missing)
+    assert r.returncode == 0 and "1 skipped" in r.stdout and "THOR2EXP_SHARED" in r.stdout, r.stdout
+    for env in ({"THOR2EXP_REQUIRE_SHARED": "1"}, {"CI": "true"}):
+        r = _run_pytest(tmp_path, THOR2EXP_SHARED=missing, **env)
+        assert r.returncode != 0 and "shared meshes not found" in r.stdout, r.stdout
+    meshes = tmp_path / "elsewhere" / "assets" / "meshes" / "cube"
+    meshes.mkdir(parents=True)
+    (meshes / "textured.obj").write_text("v 0 0 0\n")
+    r = _run_pytest(tmp_path, THOR2EXP_SHARED=str(tmp_path / "elsewhere"), THOR2EXP_REQUIRE_SHARED="1")
+    assert r.returncode == 0 and "1 passed" in r.stdout, r.stdout
+
+
+def test_ci_requires_the_shared_meshes():
+    text = (REPO / ".ci" / "run").read_text()
+    lines = [ln.strip() for ln in text.splitlines() if not ln.strip().startswith("#")]
+    assert "export THOR2EXP_REQUIRE_SHARED=1" in lines
+    assert lines.index("export THOR2EXP_REQUIRE_SHARED=1") < next(i for i, ln in enumerate(lines) if "test.sh" in ln)
