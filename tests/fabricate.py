@@ -15,7 +15,6 @@ instances, arrays), so tests can compare the readers' output with the truth. Con
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -25,6 +24,7 @@ import yaml
 
 from thor2exp.camera import Intrinsics
 from thor2exp.data.pcd import pack_rgb, write_pcd
+from thor2exp.testing.geometry import box_view, camera_pose  # re-exported: part of this module's API
 
 __all__ = ["write_rgb_png", "write_u16_png", "write_u8_png", "corrupt", "scene_arrays", "make_uwis_tree",
            "make_ocid_tree", "box_view", "camera_pose", "make_synthetic_library", "make_ycb_tree", "small_intrinsics"]
@@ -167,38 +167,6 @@ def make_ocid_tree(root: Path, sequences: Sequence[tuple[str, str, str, str | No
 
 
 # -- synthetic view library -----------------------------------------------------------------------------------------
-def camera_pose(azimuth_deg: float, polar_deg: float, radius: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
-    """THOR's view-sphere camera (spec §1.2): (position (3,), R (3, 3) whose columns are the OpenCV camera axes
-    x = right, y = down, z = forward in world coordinates). World: Z up; a = 0 is on the −Y side looking along +Y.
-    """
-    a, b = math.radians(azimuth_deg), math.radians(polar_deg)
-    pos = radius * np.array([math.sin(b) * math.sin(a), -math.sin(b) * math.cos(a), math.cos(b)])
-    h, p = a, b - math.pi / 2  # Panda3D HPR = (a, b - 90, 0): M = Rz(h) Rx(p)
-    Rz = np.array([[math.cos(h), -math.sin(h), 0], [math.sin(h), math.cos(h), 0], [0, 0, 1]])
-    Rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
-    M = Rz @ Rx
-    right, forward, up = M[:, 0], M[:, 1], M[:, 2]
-    return pos, np.stack([right, -up, forward], axis=1)
-
-
-def box_view(half_extents: Sequence[float], azimuth: float, polar: float, K: Intrinsics,
-             radius: float = 1.5) -> np.ndarray:
-    """Depth (H, W) float64 metres (z along the optical axis, 0 = background) of an axis-aligned box centred at the
-    world origin, seen from the view-sphere camera (a, b). Slab-method ray casting."""
-    pos, R = camera_pose(azimuth, polar, radius)
-    rows, cols = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
-    d_cam = np.stack([(cols - K.cx) / K.fx, (rows - K.cy) / K.fy, np.ones_like(cols)], axis=-1)  # z = 1
-    d_w = d_cam @ R.T
-    he = np.asarray(half_extents, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t1 = (-he - pos) / d_w
-        t2 = (he - pos) / d_w
-    tmin = np.nanmax(np.minimum(t1, t2), axis=-1)
-    tmax = np.nanmin(np.maximum(t1, t2), axis=-1)
-    hit = (tmax >= tmin) & (tmin > 0)
-    return np.where(hit, tmin, 0.0)  # t along a ray with unit z component = depth z
-
-
 def make_synthetic_library(root: Path, objects: Sequence[tuple[str, Sequence[float], tuple[int, int, int]]] = (
         ("red_box", (0.10, 0.06, 0.04), (200, 30, 30)), ("blue_slab", (0.12, 0.12, 0.02), (40, 60, 210))),
         azimuths: Sequence[int] = (0, 90, 180, 270), polars: Sequence[int] = (40, 90, 140),

@@ -5,13 +5,14 @@
   :func:`color_set_id`, :func:`aligned_cloud` (a THOR-like final aligned cloud).
 * :mod:`thor2exp.testing.geometry`: analytic solids (:class:`Box`, :class:`Cylinder`) ray-cast exactly per pixel by
   :func:`render_scene`, :func:`demo_frame` (six solids in a UW-IS frame), :func:`box_surface`,
-  :func:`random_rotation`. This small exact ray caster is independent of the renderer (``thor2exp.render``), so the
-  geometry and descriptor tests do not depend on it.
+  :func:`random_rotation`; :func:`camera_pose` (THOR's view-sphere camera) and :func:`box_view` (the exact depth
+  of a box seen from it). These small exact ray casters are independent of the renderer (``thor2exp.render``), so
+  the geometry, descriptor and reader tests do not depend on it.
 """
 
 from .color import SMALL_PARAMS, small_network
 from .descriptors import N_SETS, FakePalette, aligned_cloud, color_set_id
-from .geometry import Box, Cylinder, box_surface, demo_frame, random_rotation, render_scene
+from .geometry import Box, Cylinder, box_surface, box_view, camera_pose, demo_frame, random_rotation, render_scene
 
 __all__ = [
     "SMALL_PARAMS",
@@ -23,6 +24,8 @@ __all__ = [
     "Box",
     "Cylinder",
     "box_surface",
+    "box_view",
+    "camera_pose",
     "demo_frame",
     "random_rotation",
     "render_scene",

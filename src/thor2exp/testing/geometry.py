@@ -5,18 +5,22 @@
   colours (a per-face / per-half colour, so TOPS2 sees colour structure).
 * :func:`demo_frame`: six boxes and cylinders at 0.8-1.5 m in a 1280 x 720 UW-IS frame, some overlapping.
 * :func:`box_surface`: a dense sample of a box's surface (for view-normalisation tests without rendering).
+* :func:`camera_pose` / :func:`box_view`: THOR's view-sphere camera and the exact depth image of an axis-aligned
+  box at the origin seen from it (slab-method ray casting; the synthetic view libraries the tests fabricate).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
 from ..camera import Intrinsics
 
-__all__ = ["Box", "Cylinder", "render_scene", "demo_frame", "random_rotation", "box_surface"]
+__all__ = ["Box", "Cylinder", "render_scene", "demo_frame", "random_rotation", "box_surface", "camera_pose",
+           "box_view"]
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -195,3 +199,38 @@ def box_surface(extent: tuple[float, float, float], step: float, rng: np.random.
     if rng is not None and jitter > 0:
         pts = pts + rng.normal(0, jitter, pts.shape)
     return pts
+
+
+# -- the view-sphere camera and a box seen from it (fabricated synthetic view libraries) ------------------------------
+
+
+def camera_pose(azimuth_deg: float, polar_deg: float, radius: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """THOR's view-sphere camera (spec §1.2): (position (3,), R (3, 3) whose columns are the OpenCV camera axes
+    x = right, y = down, z = forward in world coordinates). World: Z up; a = 0 is on the −Y side looking along +Y.
+    """
+    a, b = math.radians(azimuth_deg), math.radians(polar_deg)
+    pos = radius * np.array([math.sin(b) * math.sin(a), -math.sin(b) * math.cos(a), math.cos(b)])
+    h, p = a, b - math.pi / 2  # Panda3D HPR = (a, b - 90, 0): M = Rz(h) Rx(p)
+    Rz = np.array([[math.cos(h), -math.sin(h), 0], [math.sin(h), math.cos(h), 0], [0, 0, 1]])
+    Rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
+    M = Rz @ Rx
+    right, forward, up = M[:, 0], M[:, 1], M[:, 2]
+    return pos, np.stack([right, -up, forward], axis=1)
+
+
+def box_view(half_extents: Sequence[float], azimuth: float, polar: float, K: Intrinsics,
+             radius: float = 1.5) -> np.ndarray:
+    """Depth (H, W) float64 metres (z along the optical axis, 0 = background) of an axis-aligned box centred at the
+    world origin, seen from the view-sphere camera (a, b). Slab-method ray casting."""
+    pos, R = camera_pose(azimuth, polar, radius)
+    rows, cols = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    d_cam = np.stack([(cols - K.cx) / K.fx, (rows - K.cy) / K.fy, np.ones_like(cols)], axis=-1)  # z = 1
+    d_w = d_cam @ R.T
+    he = np.asarray(half_extents, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-he - pos) / d_w
+        t2 = (he - pos) / d_w
+    tmin = np.nanmax(np.minimum(t1, t2), axis=-1)
+    tmax = np.nanmin(np.maximum(t1, t2), axis=-1)
+    hit = (tmax >= tmin) & (tmin > 0)
+    return np.where(hit, tmin, 0.0)  # t along a ray with unit z component = depth z
