@@ -11,11 +11,10 @@ import numpy as np
 from .mesh import TexturedMesh
 from .scene_params import EnvironmentParams, TextureParams
 
-__all__ = ["BACKGROUND_IDS", "make_texture", "background_meshes"]
+__all__ = ["make_texture", "background_meshes"]
 
 # Instance ids of the static background meshes in the renderer (objects use 1..k; labels.png maps these to 0).
 _TABLE_ID, _WALL_ID, _FLOOR_ID = 1001, 1002, 1003
-BACKGROUND_IDS = (_TABLE_ID, _WALL_ID, _FLOOR_ID)
 
 
 def _periodic_noise(n: int, feature_px: float, rng: np.random.Generator, aspect: float = 1.0) -> np.ndarray:

@@ -1,8 +1,8 @@
 """Parameters of the cluttered-scene generator (:mod:`thor2exp.render.scenes`): occlusion thresholds, textures,
 lights, environments, camera poses, object placement, and :class:`SceneParams`, which holds them all.
 
-Every class is a frozen dataclass whose ``__post_init__`` rejects a bad value with a ConfigError naming the key
-(``scenes.<group>.<key>``). Defaults are the values documented in docs/scenes.md.
+Frozen dataclasses; the Hydra group ``render/scenes*.yaml`` holds the same keys (docs/scenes.md). Invalid
+values raise a ConfigError naming the key (``scenes.<group>.<key>``).
 """
 
 from __future__ import annotations
