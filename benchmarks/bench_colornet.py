@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._util import median_time, peak_rss_mb, result
+from benchmarks.util import median_time, peak_rss_mb, result
 
 
 def all_srgb_lab() -> np.ndarray:

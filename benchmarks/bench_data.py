@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._util import peak_rss_mb, result
+from benchmarks.util import peak_rss_mb, result
 
 
 def _fabricate_entry(root: Path, n_total: int, per_unit: int = 288, layers: int = 7):

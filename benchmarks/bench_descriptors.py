@@ -47,7 +47,7 @@ import time
 
 import numpy as np
 
-from benchmarks._util import peak_rss_mb, result
+from benchmarks.util import peak_rss_mb, result
 
 
 def _median(fn, repeat: int, warmup: int = 2) -> tuple[float, float]:

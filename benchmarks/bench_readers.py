@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._util import median_time, result
+from benchmarks.util import median_time, result
 
 
 def _uwis_frame(root: Path, rng: np.random.Generator) -> None:

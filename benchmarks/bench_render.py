@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._util import median_time, result
+from benchmarks.util import median_time, result
 
 
 def render_views_per_second(obj=None, n_views: int = 144, workers: int = 2, width: int = 800, height: int = 600,

@@ -6,7 +6,7 @@ Usage::
     python benchmarks/run.py --list
 
 Each benchmark NAME lives in ``benchmarks/bench_NAME.py`` and defines ``run(quick: bool) -> list[dict]``
-(rows made by ``benchmarks._util.result``). Every benchmark runs in its own fresh Python process, so peak
+(rows made by ``benchmarks.util.result``). Every benchmark runs in its own fresh Python process, so peak
 memory figures are per benchmark and one benchmark's caches cannot flatter another's.
 """
 
