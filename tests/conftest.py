@@ -18,8 +18,8 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_SHARED = REPO.parent / "shared"
 
 
-def shared_root() -> Path:
-    """The shared assets folder: ``$THOR2EXP_SHARED`` when set, else ``<repo>/../shared``."""
+def shared_dir() -> Path:
+    """The shared folder (meshes, ...): ``$THOR2EXP_SHARED`` when set, else ``<repo>/../shared``."""
     env = os.environ.get("THOR2EXP_SHARED", "").strip()
     return Path(env).expanduser() if env else DEFAULT_SHARED
 
@@ -31,7 +31,22 @@ def shared_required() -> bool:
             or os.environ.get("CI", "").strip().lower() in truthy)
 
 
-SHARED_MESHES = shared_root() / "assets" / "meshes"
+def missing_shared(path: Path, what: str) -> None:
+    """Skip the running test because ``what`` is not at ``path``, or fail it where :func:`shared_required`."""
+    msg = f"{what} not found at {path}; set THOR2EXP_SHARED to the shared folder (default: {DEFAULT_SHARED})"
+    if shared_required():
+        pytest.fail(msg + " (required here: THOR2EXP_REQUIRE_SHARED / CI is set)", pytrace=False)
+    pytest.skip(msg)
+
+
+def require_shared(path: Path, what: str) -> Path:
+    """``path`` if it exists; otherwise :func:`missing_shared`."""
+    if not path.exists():
+        missing_shared(path, what)
+    return path
+
+
+SHARED_MESHES = shared_dir() / "assets" / "meshes"
 
 
 def shared_dir() -> Path:
@@ -67,12 +82,8 @@ def rng() -> np.random.Generator:
 def shared_meshes() -> Path:
     """The real scanned textured meshes (``<shared>/assets/meshes/*/textured.obj``); skip, or fail under CI, when
     absent."""
-    if not SHARED_MESHES.is_dir() or not any(SHARED_MESHES.glob("*/textured.obj")):
-        msg = (f"shared meshes not found at {SHARED_MESHES}; set THOR2EXP_SHARED to the folder holding "
-               f"assets/meshes/<name>/textured.obj (default: {DEFAULT_SHARED})")
-        if shared_required():
-            pytest.fail(msg + " (required here: THOR2EXP_REQUIRE_SHARED / CI is set)", pytrace=False)
-        pytest.skip(msg)
+    if not any(SHARED_MESHES.glob("*/textured.obj")):
+        missing_shared(SHARED_MESHES, "shared meshes")
     return SHARED_MESHES
 
 
