@@ -19,7 +19,7 @@ DEFAULT_SHARED = REPO.parent / "shared"
 
 
 def shared_dir() -> Path:
-    """The shared folder (meshes, ...): ``$THOR2EXP_SHARED`` when set, else ``<repo>/../shared``."""
+    """The shared folder (meshes, the THOR parity set): ``$THOR2EXP_SHARED`` when set, else ``<repo>/../shared``."""
     env = os.environ.get("THOR2EXP_SHARED", "").strip()
     return Path(env).expanduser() if env else DEFAULT_SHARED
 
@@ -47,24 +47,6 @@ def require_shared(path: Path, what: str) -> Path:
 
 
 SHARED_MESHES = shared_dir() / "assets" / "meshes"
-
-
-def shared_dir() -> Path:
-    """The shared folder beside the checkout (meshes, the THOR parity set): ``$THOR2EXP_SHARED``, else
-    ``<repo>/../shared``."""
-    env = os.environ.get("THOR2EXP_SHARED")
-    return Path(env) if env else REPO.parent / "shared"
-
-
-def require_shared(path: Path, what: str) -> Path:
-    """``path`` if it exists; otherwise skip the test, or FAIL it on CI (``CI=true``), where the shared folder must
-    be provided (set THOR2EXP_SHARED)."""
-    if path.exists():
-        return path
-    msg = f"{what} not found at {path} (set THOR2EXP_SHARED to the shared folder)"
-    if os.environ.get("CI", "").lower() == "true":
-        pytest.fail(msg)
-    pytest.skip(msg)
 
 
 @pytest.fixture

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import open3d as o3d
 import pytest
 from hypothesis import given, settings, strategies as st
 
@@ -224,7 +225,6 @@ def test_canonical_order_run_local_sort_equals_full_lexsort():
 def test_voxel_order_open3d_is_open3ds_own_output_order():
     """cloud.voxel_order=open3d: the down-sampled points in the order of Open3D's own voxel_down_sample +
     remove_radius_outlier on the non-boundary points in pixel order (THOR's cloud, spec §6.2 steps 4-8)."""
-    o3d = pytest.importorskip("open3d")
     rgb, depth, labels, K = _plate_frame(box=(0, 80, 30, 130))  # the top row is a cut: boundary points
     rr, cc = np.mgrid[0:labels.shape[0], 0:labels.shape[1]]
     depth = np.where(labels == 7, depth + 0.02 * np.sin(cc / 9.0) * np.cos(rr / 11.0), 0.0)  # a curved surface
