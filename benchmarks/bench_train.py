@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._util import result
+from benchmarks.util import result
 
 N_FULL, N_QUICK = 50_000, 640
 N_C, N_S, LAYERS, CLASSES = 23, 31, 7, 17

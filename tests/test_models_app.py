@@ -36,7 +36,7 @@ def compose_cfg(overrides: list[str]):
 
 @pytest.fixture(scope="module")
 def small_net(tmp_path_factory):
-    from thor2exp.color.testing import SMALL_PARAMS, small_network
+    from thor2exp.testing.color import SMALL_PARAMS, small_network
 
     base = tmp_path_factory.getbasetemp() / "small_colornet"
     net = small_network(base)
