@@ -19,7 +19,7 @@
   cKDTree ball count on the same voxel-down-sampled objects (masks must be equal).
 
 * ``realistic frames``: cluttered 1280 x 720 scenes rendered by the project's scene generator
-  (``benchmarks/_frames.py``; generated once and cached under ``$THOR2EXP_OUTPUTS/bench_frames``): 36 frames of the
+  (``benchmarks/frames.py``; generated once and cached under ``$THOR2EXP_OUTPUTS/bench_frames``): 36 frames of the
   procedural objects (every occlusion level and category, both environments) and 72 frames of the real scanned
   meshes of ``../shared/assets/meshes`` (skipped when absent); ``--quick``: 6 frames of each. Through the public
   API, per frame: reading (``UWISReader.load``), describing the evaluated instances in one process
@@ -251,7 +251,7 @@ def _same_results(a, b) -> bool:
 
 def realistic_frame_rows(quick: bool, palette) -> list[dict]:
     """Read / describe / pipelined-pass rows on the cached realistic frame sets (module docstring)."""
-    from benchmarks._frames import frame_set
+    from benchmarks.frames import frame_set
     from thor2exp.data import UWISReader
     from thor2exp.describe import DescribeParams, describe_frame
     from thor2exp.describer import FrameDescriber

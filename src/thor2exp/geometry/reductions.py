@@ -1,4 +1,5 @@
-"""Exact, faster forms of small reductions on (N, k) row arrays (speed only; results are bit-identical).
+"""Exact, faster forms of small reductions (speed only; results are bit-identical): column min / max of (N, k)
+row arrays, and ``np.gradient`` / last-repeated differences of many line segments in one pass.
 
 NumPy reduces ``a.min(axis=0)`` of a C-ordered (N, 3) array with an inner loop of length 3, which is ~8x slower
 than reducing each contiguous-strided column on its own. min / max are exact, so the per-column form returns the

@@ -69,7 +69,7 @@ def frame_set(kind: str, quick: bool = False, workers: int = 1) -> Path | None:
     return root
 
 
-if __name__ == "__main__":  # pre-generate: python -m benchmarks._frames [--quick]
+if __name__ == "__main__":  # pre-generate: python -m benchmarks.frames [--quick]
     import sys
 
     q = "--quick" in sys.argv
