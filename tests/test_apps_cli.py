@@ -15,7 +15,7 @@ import psutil
 import pytest
 
 from fabricate import make_synthetic_library
-from thor2exp.color.testing import SMALL_PARAMS, small_network
+from thor2exp.testing.color import SMALL_PARAMS, small_network
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
