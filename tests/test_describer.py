@@ -187,7 +187,9 @@ def test_auto_policy_measures_both_ways_and_keeps_results(palette):
         for i in range(12):
             _same(d(rgb, depth, labels, K), ref)
         counts = d.mode_counts
-        assert sum(counts.values()) == 17 and min(counts.values()) >= 3  # the probe: both ways keep being measured
+        # which way the 12 later frames go depends on this machine's timings; the probe schedule itself is pinned
+        # down with injected timings in test_mode_policy_probes_the_other_way
+        assert sum(counts.values()) == 17 and min(counts.values()) >= 2
 
 
 def test_mode_policy_follows_the_measurements():
@@ -202,6 +204,20 @@ def test_mode_policy_follows_the_measurements():
     assert p.choose(60_000, 4) == "pool"     # large frame: sharing wins
     assert p.choose(60_000, 1) == "local"    # one object
     assert _ModePolicy("pool").choose(10, 5) == "pool" and _ModePolicy("local").choose(10 ** 6, 5) == "local"
+
+
+def test_mode_policy_probes_the_other_way():
+    from thor2exp.describer import _ModePolicy
+
+    p = _ModePolicy("auto", probe_every=4)
+    chosen = []
+    for _ in range(12):
+        mode = p.choose(10_000, 3)
+        chosen.append(mode)
+        p.record(mode, 10_000 + len(chosen), 0.050 if mode == "pool" else 0.010)  # local is always faster
+    # two frames each way first, then local, except every 4th frame (frames 4, 8, 12) which probes the pool
+    assert chosen[:4] == ["pool", "local", "pool", "local"]
+    assert [i + 1 for i, m in enumerate(chosen) if m == "pool" and i >= 4] == [8, 12]
 
 
 def _uwis_tree(root):
