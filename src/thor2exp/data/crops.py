@@ -1,0 +1,511 @@
+"""Object crops (RGB + surface normals) for the ViT baseline, cached through :mod:`thor2exp.cache`, and their
+Lightning DataModules.
+
+Decoding a frame (three PNGs) and computing its normals costs far more than reading a cached crop, and a ViT
+reads every crop once per epoch, so crops are computed once per (data, crop parameters) and memory-mapped
+(``uint8``, 2 · 224 · 224 · 3 = 301 kB per object).
+
+* :class:`SyntheticCropStage` (``vit_crops_synthetic``): every view of the synthetic view library; the object
+  mask is depth > 0. Unit = one object × one polar angle (as the descriptor stage). Arrays ``rgb``, ``normals``
+  (n, S, S, 3) uint8, ``class_id`` int16, ``azimuth`` int16, ``polar`` int16, ``box`` (n, 3) int32
+  (top, left, side).
+* :class:`FrameCropStage` (``vit_crops_frames``): every evaluated instance of a frame dataset read by the existing
+  readers (UW-IS Occluded / generated scenes, OCID, the YCB real-image manifest). Unit = one video / sequence /
+  YCB object, or batches of ``frames_per_unit`` of its frames. Arrays ``rgb``, ``normals``, ``class_id``,
+  ``instance_id`` int32, ``frame_index`` int32, ``box``; ``extra`` holds the frames (ids, tags), objects and
+  excluded objects with their reasons (empty masks, unknown classes, corrupt files), as the descriptor stage.
+* :class:`CropDataModule`: training crops of one view set with the descriptor DataModules' split
+  (:class:`~thor2exp.data.library.SplitParams`, same seed -> same split function) plus, optionally, the real
+  YCB crops (``real``: a ``conf/dataset/ycb_real.yaml`` mapping; its ``fraction`` / ``seed`` give the
+  "S + x % YCB" subset), which all go to the training side.
+* :class:`CropEvalDataModule`: the evaluated objects of a frame dataset with their crops and records.
+
+Batches: ``(rgb (B, 3, S, S), normals (B, 3, S, S), y (B,))`` float32 ImageNet-normalised (training) and dicts
+``index, y, rgb, normals`` (evaluation).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ..cache import KeyInputs, UnitResult
+from ..config import build_params, to_plain
+from ..errors import ConfigError, CorruptInput, ObjectSkip, SkipCounter
+from ..hashing import file_manifest
+from ..models.crops import CropParams, make_crop, to_tensor
+
+__all__ = ["SyntheticCropStage", "FrameCropStage", "crop_params", "CropDataset", "CropEvalDataset", "CropRecord",
+           "CropDataModule", "CropEvalDataModule", "CROP_STAGE_VERSION"]
+
+#: Bump when the crop computation changes (normals, box geometry, resizing): it enters the cache keys.
+CROP_STAGE_VERSION = 1
+
+
+def crop_params(crops: Mapping[str, Any] | CropParams | None) -> CropParams:
+    """:class:`CropParams` from the ``crops`` config mapping (strict: a wrong key names itself)."""
+    return build_params(CropParams, crops, "crops")
+
+
+def _arrays(crops: list, size: int, meta: dict[str, tuple[list, Any]]) -> dict[str, np.ndarray]:
+    n = len(crops)
+    out = {"rgb": np.stack([c.rgb for c in crops]) if n else np.zeros((0, size, size, 3), np.uint8),
+           "normals": np.stack([c.normals for c in crops]) if n else np.zeros((0, size, size, 3), np.uint8),
+           "box": np.array([[c.box.top, c.box.left, c.box.side] for c in crops], dtype=np.int32).reshape(n, 3)}
+    for k, (vals, dt) in meta.items():
+        out[k] = np.array(vals, dtype=dt).reshape(n)
+    return out
+
+
+class _Lazy:
+    _lazy_fields = ("_lib", "_reader", "_units_cache")
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in self._lazy_fields}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+
+
+class SyntheticCropStage(_Lazy):
+    """Crops of the synthetic view library (module docstring). ``root``: the library; ``crops``: CropParams;
+    ``objects``: names (default all); ``view_set``: the views to crop (default ``all``); ``strict``: a corrupt
+    view file raises instead of being counted."""
+
+    name = "vit_crops_synthetic"
+    version = CROP_STAGE_VERSION
+    strict_reasons = ("corrupt_input",)
+
+    def __init__(self, root: str | Path, crops: CropParams, objects: Sequence[str] | None = None,
+                 view_set: str = "all", strict: bool = False):
+        self.root, self.crops, self.view_set, self.strict = str(root), crops, str(view_set), bool(strict)
+        self.objects = None if objects is None else tuple([objects] if isinstance(objects, str) else objects)
+
+    def library(self):
+        if getattr(self, "_lib", None) is None:
+            from .synthetic import SyntheticLibrary
+
+            self._lib = SyntheticLibrary(self.root)
+        return self._lib
+
+    def _objects(self):
+        lib = self.library()
+        return lib.objects if self.objects is None else tuple(lib.object(n) for n in self.objects)
+
+    def key_inputs(self) -> KeyInputs:
+        from .synthetic import view_paths
+
+        lib, root = self.library(), Path(self.root)
+        vs = lib.view_set(self.view_set)
+        per_unit = {}
+        for o in self._objects():
+            for b in sorted(vs.polars):
+                files = [p for a in sorted(vs.azimuths) for p in view_paths(root, o.name, a, b)]
+                per_unit[f"o{o.class_id:03d}_p{b:03d}"] = file_manifest([f for f in files if f.is_file()], root=root)
+        config = {"crops": self.crops, "objects": [o.name for o in self._objects()], "view_set": self.view_set}
+        return KeyInputs(config=config, shared_inputs=file_manifest([root / "library.json"], root=root),
+                         unit_inputs=per_unit)
+
+    def units(self) -> list[str]:
+        polars = sorted(self.library().view_set(self.view_set).polars)
+        return [f"o{o.class_id:03d}_p{b:03d}" for o in self._objects() for b in polars]
+
+    def compute(self, unit: str) -> UnitResult:
+        from .frames import FrameDecodeError
+
+        m = re.fullmatch(r"o(\d+)_p(\d+)", unit)
+        if not m:
+            raise ConfigError(f"synthetic crop stage: malformed unit name {unit!r}")
+        lib = self.library()
+        obj, polar = lib.objects[int(m.group(1))], int(m.group(2))
+        skips, excluded, crops = SkipCounter(), [], []
+        cid, az, po = [], [], []
+        for a in sorted(lib.view_set(self.view_set).azimuths):
+            try:
+                view = lib.load_view(obj.name, a, polar)
+                crop = make_crop(view.rgb, view.depth_m, view.mask, view.intrinsics, self.crops)
+            except (FrameDecodeError, ObjectSkip) as e:
+                if isinstance(e, FrameDecodeError) and self.strict:
+                    raise
+                skip = e if isinstance(e, ObjectSkip) else CorruptInput(str(e), object=obj.name)
+                skips.add(skip, object=obj.name)
+                excluded.append({"object": obj.name, "azimuth": a, "polar": polar, "reason": skip.reason,
+                                 "message": str(e), "file": getattr(e, "path", None)})
+                continue
+            crops.append(crop)
+            cid.append(obj.class_id), az.append(a), po.append(polar)
+        arrays = _arrays(crops, self.crops.size, {"class_id": (cid, np.int16), "azimuth": (az, np.int16),
+                                                  "polar": (po, np.int16)})
+        return UnitResult(arrays=arrays, skips=skips, extra={"object": obj.name, "polar": polar,
+                                                             "excluded": excluded})
+
+
+class FrameCropStage(_Lazy):
+    """Crops of every evaluated instance of a frame dataset (module docstring).
+
+    dataset: the dataset config (plain mapping as ``conf/dataset/<name>.yaml``); crops: CropParams; strict:
+    corrupt frames / empty masks / unknown classes raise instead of being counted; frames_per_unit: as
+    :class:`~thor2exp.data.stages.FrameDescriptorStage`.
+    """
+
+    name = "vit_crops_frames"
+    version = CROP_STAGE_VERSION
+    strict_reasons = ("corrupt_input", "empty_mask", "unknown_class")
+
+    def __init__(self, dataset: Mapping[str, Any], crops: CropParams, strict: bool = False,
+                 frames_per_unit: int | None = 64):
+        from .stages import _plain
+
+        if frames_per_unit is not None and (isinstance(frames_per_unit, bool) or not isinstance(frames_per_unit, int)
+                                            or frames_per_unit < 1):
+            raise ConfigError(f"frames_per_unit={frames_per_unit!r}: a positive integer or null")
+        self.dataset = _plain(dict(to_plain(dataset)))
+        self.crops, self.strict, self.frames_per_unit = crops, bool(strict), frames_per_unit
+
+    def reader(self):
+        if getattr(self, "_reader", None) is None:
+            from .frames import FrameReader, build_reader
+
+            r = build_reader({**self.dataset, "strict": self.strict})
+            if not isinstance(r, FrameReader):
+                raise ConfigError(f"dataset._target_={self.dataset.get('_target_')!r} is not a frame dataset; the "
+                                  f"synthetic view library uses SyntheticCropStage")
+            self._reader = r
+        return self._reader
+
+    def _units(self):
+        from .stages import frame_units
+
+        if getattr(self, "_units_cache", None) is None:
+            self._units_cache = frame_units(self.reader().frame_ids(), self.frames_per_unit)
+        return self._units_cache
+
+    def key_inputs(self) -> KeyInputs:
+        from .stages import resolved_dataset_config
+
+        r = self.reader()
+        config = {"dataset": resolved_dataset_config(self.dataset, r), "reader": type(r).__name__,
+                  "classes": list(r.classes), "crops": self.crops}
+        per_unit = {u: r.frame_manifest(fids) for u, (_, fids) in self._units().items()}
+        return KeyInputs(config=config, shared_inputs=r.shared_manifest(), unit_inputs=per_unit)
+
+    def units(self) -> list[str]:
+        return list(self._units())
+
+    def compute(self, unit: str) -> UnitResult:
+        from .frames import FrameDecodeError, record_skips
+        from .stages import _plain
+
+        try:
+            group, fids = self._units()[unit]
+        except KeyError:
+            raise ConfigError(f"frame crop stage: unknown unit {unit!r}") from None
+        reader = self.reader()
+        classes = list(reader.classes)
+        skips = SkipCounter()
+        crops, cid, inst, fidx = [], [], [], []
+        frames, objects, excluded = [], [], []
+        for fid in fids:
+            local = SkipCounter()
+            try:
+                frame = reader.load(fid)
+                record_skips(local, frame)
+            except FrameDecodeError as e:
+                if self.strict:
+                    raise
+                frame = reader.load_or_skip(fid, local)
+                skips.merge(local)
+                excluded.append({"frame_id": fid, "instance_id": None, "class_name": None, "reason": "corrupt_input",
+                                 "count": local.total, "message": str(e), "tags": {"dataset": reader.dataset},
+                                 "file": str(e.path)})
+                continue
+            skips.merge(local)
+            tags = _plain(dict(frame.tags))
+            for skip in frame.skipped:
+                excluded.append({"frame_id": fid, "instance_id": skip.context.get("instance"),
+                                 "class_name": skip.context.get("name"), "reason": skip.reason, "count": 1,
+                                 "message": str(skip), "tags": tags, "file": None})
+            fi = len(frames)
+            frames.append({"frame_id": fid, "tags": tags})
+            has_depth = tags.get("has_depth", True)
+            depth = frame.depth_m if has_depth else None
+            for iid in sorted(frame.instances):
+                cname = frame.instances[iid]
+                try:
+                    crop = make_crop(frame.rgb, depth, frame.mask(iid), frame.intrinsics, self.crops)
+                except ObjectSkip as e:
+                    skips.add(e, dataset=tags.get("dataset", "?"))
+                    excluded.append({"frame_id": fid, "instance_id": int(iid), "class_name": cname,
+                                     "reason": e.reason, "count": 1, "message": str(e), "tags": tags, "file": None})
+                    continue
+                crops.append(crop)
+                cid.append(classes.index(cname)), inst.append(int(iid)), fidx.append(fi)
+                objects.append({"frame_id": fid, "instance_id": int(iid), "class_name": cname})
+        arrays = _arrays(crops, self.crops.size, {"class_id": (cid, np.int16), "instance_id": (inst, np.int32),
+                                                  "frame_index": (fidx, np.int32)})
+        return UnitResult(arrays=arrays, skips=skips,
+                          extra={"group": group, "frames": frames, "objects": objects, "excluded": excluded})
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Datasets and DataModules
+# ----------------------------------------------------------------------------------------------------------
+
+
+class CropDataset:
+    """Training crops: ``__getitems__(positions)`` -> (rgb (B, 3, S, S), normals (B, 3, S, S), y (B,)).
+
+    ``sources``: list of (rgb, normals) array pairs (memory-mapped ``ChunkedArray`` or numpy); ``index``:
+    (n, 2) int64 rows (source, row); ``labels`` (n,) int64."""
+
+    def __init__(self, sources: Sequence[tuple[Any, Any]], index: np.ndarray, labels: np.ndarray):
+        self.sources = list(sources)
+        self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
+        self.labels = np.asarray(labels, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return int(self.labels.shape[0])
+
+    def images(self, positions: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """(B, S, S, 3) uint8 RGB and normal crops of ``positions``, in that order."""
+        pos = np.asarray(positions, dtype=np.int64)
+        idx = self.index[pos]
+        rgb = normals = None
+        for s, (ra, na) in enumerate(self.sources):
+            sel = np.flatnonzero(idx[:, 0] == s)
+            if sel.size == 0:
+                continue
+            r, n = ra.take(idx[sel, 1]) if hasattr(ra, "take") else ra[idx[sel, 1]], \
+                na.take(idx[sel, 1]) if hasattr(na, "take") else na[idx[sel, 1]]
+            if rgb is None:
+                rgb = np.empty((pos.size,) + r.shape[1:], np.uint8)
+                normals = np.empty_like(rgb)
+            rgb[sel], normals[sel] = r, n
+        return rgb, normals
+
+    def __getitems__(self, positions: Sequence[int]):
+        import torch
+
+        rgb, normals = self.images(positions)
+        return to_tensor(rgb), to_tensor(normals), torch.from_numpy(self.labels[np.asarray(positions, np.int64)])
+
+    def __getitem__(self, i: int):
+        r, n, y = self.__getitems__([int(i)])
+        return r[0], n[0], y[0]
+
+
+@dataclass(frozen=True)
+class CropRecord:
+    """One evaluated object: row ``index`` of the crop arrays, its frame, instance, ground truth and tags."""
+
+    index: int
+    frame_id: str
+    instance_id: int
+    class_name: str
+    class_id: int
+    tags: Mapping[str, Any]
+
+
+class CropEvalDataset(CropDataset):
+    """Evaluation batches: dict ``index`` (B,), ``y`` (B,), ``rgb`` / ``normals`` (B, 3, S, S)."""
+
+    def __getitems__(self, positions: Sequence[int]):
+        import torch
+
+        pos = np.asarray(positions, dtype=np.int64)
+        rgb, normals, y = super().__getitems__(pos)
+        return {"index": torch.from_numpy(pos.copy()), "y": y, "rgb": rgb, "normals": normals}
+
+    def __getitem__(self, i: int):
+        return {k: v[0] for k, v in self.__getitems__([int(i)]).items()}
+
+
+def _lightning():
+    import lightning as L
+
+    return L
+
+
+def _prepare(stage, cache_dir, workers, progress):
+    from .. import cache as cache_mod
+    from .datamodules import check_strict
+
+    report = cache_mod.prepare(stage, cache_dir, workers=workers, progress=progress)
+    check_strict(stage, report.path)
+    return report
+
+
+class CropDataModule(_lightning().LightningDataModule):
+    """ViT training crops (module docstring).
+
+    Parameters (plain values; ``save_hyperparameters``)
+    ----------
+    root: the synthetic view library. cache_dir: the cache folder (crop entries live beside descriptor ones).
+    view_set: ``front`` | ``side`` | ``top`` | ``all`` (default ``all``: the ViT sees every rendered view).
+    crops: CropParams fields. split: SplitParams fields (the descriptor DataModules' split; same seed -> same
+    split function over this module's view order: objects in class order, then polar, then azimuth).
+    real: a YCB real-image dataset config (``conf/dataset/ycb_real.yaml``) whose crops join the training side,
+    or None (synthetic only). objects: library object names (default all).
+    batch_size, num_workers, shuffle_seed, prepare_workers, progress, strict: as the descriptor DataModules.
+
+    After ``setup()``: ``train_set``, ``val_set`` (:class:`CropDataset`), ``class_names``, ``n_classes``,
+    :meth:`summary`.
+    """
+
+    def __init__(self, root: str, cache_dir: str, view_set: str = "all", crops: Mapping[str, Any] | None = None,
+                 split: Mapping[str, Any] | None = None, real: Mapping[str, Any] | None = None,
+                 objects: Sequence[str] | None = None, batch_size: int = 32, num_workers: int = 0,
+                 shuffle_seed: int = 0, prepare_workers: int = 1, progress: bool = False, strict: bool = False):
+        super().__init__()
+        crops, split, real = to_plain(crops), to_plain(split), to_plain(real)
+        self.save_hyperparameters()
+        from .library import SplitParams
+        from .viewsets import VIEW_SET_NAMES
+
+        if view_set not in VIEW_SET_NAMES:
+            raise ConfigError(f"view_set={view_set!r}: choose one of {list(VIEW_SET_NAMES)}")
+        self.root, self.cache_dir, self.view_set = str(root), str(cache_dir), view_set
+        self.crops = crop_params(crops)
+        self.split = build_params(SplitParams, split, "split")
+        self.real = None if real is None else dict(real)
+        if self.real is not None and self.real.get("root") in (None, "", "???"):
+            raise ConfigError("real.root: the YCB real-image runs need your YCB image manifest: set "
+                              "real.root=/path/to/ycb_real (the folder holding manifest.yaml, format "
+                              "thor2exp.ycb-real, docs/datasets.md)")
+        self.objects = None if objects is None else [str(o) for o in objects]
+        self.batch_size, self.num_workers, self.shuffle_seed = int(batch_size), int(num_workers), int(shuffle_seed)
+        self.prepare_workers, self.progress, self.strict = int(prepare_workers), bool(progress), bool(strict)
+        self.train_set: CropDataset | None = None
+
+    def stages(self) -> list:
+        out = [SyntheticCropStage(self.root, self.crops, self.objects, self.view_set, self.strict)]
+        if self.real is not None:
+            real = dict(self.real)
+            if real.get("classes") is None:  # the real images are read with the library's classes
+                real["classes"] = list(out[0].library().classes)
+            out.append(FrameCropStage(real, self.crops, strict=self.strict))
+        return out
+
+    def prepare_data(self) -> None:
+        self.prepare_reports = [_prepare(s, self.cache_dir, self.prepare_workers, self.progress)
+                                for s in self.stages()]
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        from .. import cache as cache_mod
+        from .library import split_library
+
+        stages = self.stages()
+        syn = cache_mod.load(stages[0], self.cache_dir)
+        self.class_names = tuple(stages[0].library().classes)
+        self.n_classes = len(self.class_names)
+        labels = syn.small("class_id").astype(np.int64)
+        if labels.size == 0:
+            raise ConfigError(f"{syn.path}: no crops in view set {self.view_set!r}")
+        tr, va = split_library(labels, syn.small("azimuth"), syn.small("polar"), self.split)
+        sources = [(syn.array("rgb"), syn.array("normals"))]
+        tr_index = np.stack([np.zeros_like(tr), tr], 1)
+        tr_labels = labels[tr]
+        self.entries = [syn]
+        self.n_real = 0
+        if self.real is not None:
+            real = cache_mod.load(stages[1], self.cache_dir)
+            names = list(stages[1].reader().classes)
+            rl = real.small("class_id").astype(np.int64)
+            # map the real reader's class ids onto the library's classes by name
+            missing = sorted({names[i] for i in np.unique(rl)} - set(self.class_names))
+            if missing:
+                raise ConfigError(f"real: classes {missing} of the YCB images are not classes of the synthetic "
+                                  f"library {list(self.class_names)}; set real.classes / real.aliases")
+            rl = np.array([self.class_names.index(names[i]) for i in rl], dtype=np.int64)
+            sources.append((real.array("rgb"), real.array("normals")))
+            ri = np.arange(rl.size, dtype=np.int64)
+            tr_index = np.concatenate([tr_index, np.stack([np.ones_like(ri), ri], 1)])
+            tr_labels = np.concatenate([tr_labels, rl])
+            self.entries.append(real)
+            self.n_real = int(rl.size)
+        self.train_set = CropDataset(sources, tr_index, tr_labels)
+        self.val_set = CropDataset(sources[:1], np.stack([np.zeros_like(va), va], 1), labels[va])
+
+    def train_dataloader(self):
+        from .datamodules import make_dataloader
+
+        return make_dataloader(self.train_set, self.batch_size, shuffle=True, seed=self.shuffle_seed,
+                               num_workers=self.num_workers)
+
+    def val_dataloader(self):
+        from .datamodules import make_dataloader
+
+        return make_dataloader(self.val_set, self.batch_size, num_workers=self.num_workers)
+
+    def summary(self) -> dict[str, Any]:
+        from .library import label_counts
+
+        return {"view_set": self.view_set, "train": len(self.train_set), "val": len(self.val_set),
+                "real": self.n_real, "train_per_class": label_counts(self.train_set.labels, self.n_classes),
+                "caches": [str(e.path) for e in self.entries],
+                "skipped": {str(e.path): e.skips.to_dict() for e in self.entries}}
+
+
+class CropEvalDataModule(_lightning().LightningDataModule):
+    """The evaluated objects of a frame dataset (UW-IS, scenes, OCID) as crops. ``dataset``: its config
+    mapping; ``classes``: the model's class names (a dataset class missing from them is an error at setup).
+    After ``setup()``: ``records`` (:class:`CropRecord`), ``excluded`` (dicts with reason), ``skips``,
+    ``dataset`` (:class:`CropEvalDataset`)."""
+
+    def __init__(self, dataset: Mapping[str, Any], cache_dir: str, crops: Mapping[str, Any] | None = None,
+                 batch_size: int = 64, num_workers: int = 0, prepare_workers: int = 1, progress: bool = False,
+                 strict: bool = False, frames_per_unit: int | None = 64):
+        super().__init__()
+        dataset, crops = to_plain(dataset), to_plain(crops)
+        self.save_hyperparameters()
+        self.dataset_cfg, self.cache_dir = dict(dataset), str(cache_dir)
+        self.crops = crop_params(crops)
+        self.batch_size, self.num_workers = int(batch_size), int(num_workers)
+        self.prepare_workers, self.progress, self.strict = int(prepare_workers), bool(progress), bool(strict)
+        self.frames_per_unit = frames_per_unit
+        self.dataset: CropEvalDataset | None = None
+
+    def stage(self) -> FrameCropStage:
+        return FrameCropStage(self.dataset_cfg, self.crops, strict=self.strict, frames_per_unit=self.frames_per_unit)
+
+    def prepare_data(self) -> None:
+        self.prepare_report = _prepare(self.stage(), self.cache_dir, self.prepare_workers, self.progress)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.dataset is not None:
+            return
+        from .. import cache as cache_mod
+
+        st = self.stage()
+        entry = cache_mod.load(st, self.cache_dir)
+        self.entry = entry
+        self.class_names = tuple(st.reader().classes)
+        labels = entry.small("class_id").astype(np.int64)
+        inst = entry.small("instance_id")
+        records, excluded, row = [], [], 0
+        for extra in entry.extras():
+            tags = {f["frame_id"]: f["tags"] for f in extra["frames"]}
+            for o in extra["objects"]:
+                records.append(CropRecord(row, o["frame_id"], int(inst[row]), o["class_name"], int(labels[row]),
+                                          tags[o["frame_id"]]))
+                row += 1
+            excluded.extend(extra["excluded"])
+        if row != len(entry):
+            raise ConfigError(f"{entry.path}: {len(entry)} crops but {row} records; delete the entry and prepare again")
+        self.records, self.excluded, self.skips = records, excluded, entry.skips
+        self.dataset = CropEvalDataset([(entry.array("rgb"), entry.array("normals"))],
+                                       np.stack([np.zeros(row, np.int64), np.arange(row)], 1), labels)
+
+    def test_dataloader(self):
+        from .datamodules import make_dataloader
+
+        return make_dataloader(self.dataset, self.batch_size, num_workers=self.num_workers)
+
+    def predict_dataloader(self):
+        return self.test_dataloader()
