@@ -1,0 +1,108 @@
+"""thor2-vit (models/vit_app.py): a tiny-ViT fast_dev_run per ViT experiment config, the missing-manifest error,
+a short real training (model folder, skip on rerun, determinism), evaluation rows, and the app as a subprocess."""
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+
+from fabricate import make_synthetic_library, make_uwis_tree, make_ycb_tree, small_intrinsics
+from thor2exp.errors import ConfigError
+from thor2exp.models.vit_app import load_vit, resolve_precision, run_vit
+
+REPO = Path(__file__).resolve().parents[1]
+BOXES = (("red_box", (0.10, 0.06, 0.04), (200, 30, 30)), ("blue_slab", (0.12, 0.12, 0.02), (40, 60, 210)))
+SMALL = ["model.embed_dim=32", "model.depth=1", "model.num_heads=2", "model.img_size=32", "crops.size=32"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("vitapp")
+    make_synthetic_library(root / "lib", objects=BOXES, azimuths=(0, 90, 180, 270), polars=(40, 90, 140),
+                           size=(80, 60))
+    make_ycb_tree(root / "ycb", objects=(("001_red_box", "red_box", 5), ("002_blue_slab", "blue_slab", 5)),
+                  size=(40, 30))
+    make_uwis_tree(root / "scenes", videos=(41,), frames=1, objects=(("red_box", 1), ("blue_slab", 2), ("mug", 3)),
+                   size=(64, 48), dataset_yaml={"classes": ["red_box", "blue_slab", "mug"],
+                                                "intrinsics": small_intrinsics().to_dict()})
+    return root
+
+
+def _cfg(data, tmp, overrides):
+    base = [f"dataset.root={data / 'lib'}", f"cache_dir={data / 'cache'}", f"output_root={tmp / 'vit'}",
+            "vit_model=tiny", "batch_size=4", "progress=false"]
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        return compose("vit_app", base + list(overrides))
+
+
+@pytest.mark.parametrize("experiment", ["vit_synthetic", "vit_real20", "vit_real100"])
+def test_fast_dev_run_per_experiment(data, tmp_path, experiment):
+    over = [f"experiment={experiment}", "trainer.fast_dev_run=true"]
+    if experiment != "vit_synthetic":
+        over.append(f"real.root={data / 'ycb'}")
+    else:
+        over += ["eval_dataset._target_=uwis", f"eval_dataset.root={data / 'scenes'}"]
+    cfg = _cfg(data, tmp_path, over)
+    assert cfg.model.arch == "vit_tiny_patch16_224" and cfg.crops.size == 224
+    s = run_vit(cfg, tmp_path / "run")
+    assert s["fast_dev_run"] and s["model_dir"] is None and not any((tmp_path / "vit").rglob("model.json"))
+    assert np.isfinite(s["metrics"]["train/loss"])
+    want_real = {"vit_synthetic": 0, "vit_real20": 2, "vit_real100": 10}[experiment]
+    assert s["data"]["real"] == want_real
+    assert s["precision"] == resolve_precision("auto")
+    if experiment == "vit_synthetic":
+        e = s["eval"]
+        assert e["objects"] == 2 and e["unknown_class"] == 1  # mug is no class of the library
+        rows = list(csv.DictReader((tmp_path / "run" / "vit_predictions.csv").read_text().splitlines()))
+        assert [r["status"] for r in rows] == ["evaluated", "evaluated", "unknown_class"]
+        assert rows[0]["vit_label"] in ("red_box", "blue_slab") and 0 < float(rows[0]["vit_prob"]) <= 1
+
+
+@pytest.mark.parametrize("experiment", ["vit_real20", "vit_real100"])
+def test_real_experiments_without_manifest_stop_clearly(data, tmp_path, experiment):
+    cfg = _cfg(data, tmp_path, [f"experiment={experiment}", "trainer.fast_dev_run=true"])
+    with pytest.raises(ConfigError, match="YCB real-image manifest: pass real.root="):
+        run_vit(cfg, tmp_path / "run")
+
+
+def test_training_writes_model_skips_on_rerun_and_is_deterministic(data, tmp_path):
+    over = SMALL + ["experiment=vit_synthetic", "train.epochs=2", "train.warmup_epochs=1", "trainer.accelerator=cpu"]
+    s = run_vit(_cfg(data, tmp_path, over), tmp_path / "r1")
+    out = Path(s["model_dir"])
+    assert s["trained"] and (out / "model.safetensors").is_file() and not (out / "_work").exists()
+    assert {"train/loss", "train/acc", "val/loss", "val/acc"} <= set(s["metrics"])
+    assert list((tmp_path / "r1" / "logs").rglob("metrics.csv"))
+    s2 = run_vit(_cfg(data, tmp_path, over), tmp_path / "r2")
+    assert not s2["trained"] and s2["metrics"] == s["metrics"]
+    s3 = run_vit(_cfg(data, tmp_path, over + ["name=again"]), tmp_path / "r3")
+    a = (out / "model.safetensors").read_bytes()
+    b = (Path(s3["model_dir"]) / "model.safetensors").read_bytes()
+    assert a == b  # same config + seed -> identical weights on CPU
+    vit, meta = load_vit(out)
+    assert meta["class_names"] == ["red_box", "blue_slab"] and meta["epochs"] == 2
+    with pytest.raises(ConfigError, match="other settings"):
+        run_vit(_cfg(data, tmp_path, over + ["train.lr=0.01"]), tmp_path / "r4")
+
+
+def test_bad_keys_fail_naming_themselves(data, tmp_path):
+    with pytest.raises(ConfigError, match="fast_dev_rn"):
+        run_vit(_cfg(data, tmp_path, ["+trainer.fast_dev_rn=true"]), tmp_path / "run")
+    with pytest.raises(ConfigError, match="img_size"):
+        run_vit(_cfg(data, tmp_path, ["crops.size=32", "trainer.fast_dev_run=true"]), tmp_path / "run")
+
+
+def test_app_as_subprocess(data, tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    args = [sys.executable, "-c", "from thor2exp.cli import vit; vit()", f"dataset.root={data / 'lib'}",
+            f"cache_dir={data / 'cache'}", "experiment=vit_synthetic", "trainer.fast_dev_run=true",
+            "batch_size=2", "progress=false", *SMALL]
+    p = subprocess.run(args, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "thor2-vit vit_synthetic: fast_dev_run trained" in p.stdout
+    assert list((tmp_path / "out" / "vit_app").rglob("vit_summary.json"))
