@@ -98,3 +98,17 @@ def test_synthetic_stage_key_changes_with_crop_params(lib):
     a = cache.resolve_entry(SyntheticCropStage(str(lib / "lib"), CropParams(size=32)), lib / "c").key
     b = cache.resolve_entry(SyntheticCropStage(str(lib / "lib"), CropParams(size=48)), lib / "c").key
     assert a != b
+
+
+def test_crop_dataset_over_numpy_sources_keeps_order():
+    from thor2exp.data.crops import CropDataset
+
+    rng = np.random.default_rng(1)
+    a = rng.integers(0, 256, (4, 8, 8, 3), dtype=np.uint8)
+    b = rng.integers(0, 256, (3, 8, 8, 3), dtype=np.uint8)
+    index = np.array([[0, 2], [1, 0], [0, 1], [1, 2]])
+    ds = CropDataset([(a, a[:, ::-1].copy()), (b, b[:, ::-1].copy())], index, np.array([3, 1, 2, 0]))
+    rgb, nrm = ds.images([3, 0, 1])
+    assert np.array_equal(rgb, np.stack([b[2], a[2], b[0]])) and np.array_equal(nrm[1], a[2, ::-1])
+    x, n, y = ds.__getitems__([3, 0])
+    assert x.shape == (2, 3, 8, 8) and y.tolist() == [0, 3]

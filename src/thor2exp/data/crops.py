@@ -279,8 +279,10 @@ class CropDataset:
             sel = np.flatnonzero(idx[:, 0] == s)
             if sel.size == 0:
                 continue
-            r, n = ra.take(idx[sel, 1]) if hasattr(ra, "take") else ra[idx[sel, 1]], \
-                na.take(idx[sel, 1]) if hasattr(na, "take") else na[idx[sel, 1]]
+            rows = idx[sel, 1]
+            # numpy arrays index by rows (ndarray.take would flatten); ChunkedArray gathers with .take
+            r = ra[rows] if isinstance(ra, np.ndarray) else ra.take(rows)
+            n = na[rows] if isinstance(na, np.ndarray) else na.take(rows)
             if rgb is None:
                 rgb = np.empty((pos.size,) + r.shape[1:], np.uint8)
                 normals = np.empty_like(rgb)
