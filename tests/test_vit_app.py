@@ -55,6 +55,7 @@ def test_fast_dev_run_per_experiment(data, tmp_path, experiment):
     want_real = {"vit_synthetic": 0, "vit_real20": 2, "vit_real100": 10}[experiment]
     assert s["data"]["real"] == want_real
     assert s["precision"] == resolve_precision("auto")
+    assert "not the paper's pretrained ViT-B/16" in s["note"]
     if experiment == "vit_synthetic":
         e = s["eval"]
         assert e["objects"] == 2 and e["unknown_class"] == 1  # mug is no class of the library
@@ -106,3 +107,17 @@ def test_app_as_subprocess(data, tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     assert "thor2-vit vit_synthetic: fast_dev_run trained" in p.stdout
     assert list((tmp_path / "out" / "vit_app").rglob("vit_summary.json"))
+
+
+def test_demo_experiment_is_a_tiny_vit_and_says_so(tmp_path, monkeypatch):
+    monkeypatch.setenv("THOR2EXP_OUTPUTS", str(tmp_path / "o"))
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose("vit_app", ["experiment=vit_demo"])
+    assert cfg.model.arch == "vit_tiny_patch16_224" and cfg.model.weights is None
+    assert cfg.dataset.root == str(tmp_path / "o" / "default" / "views")
+    assert cfg.eval_dataset.root == str(tmp_path / "o" / "default" / "scenes") and cfg.train.epochs == 3
+    from thor2exp.models.vit_app import _format
+
+    s = {"name": "vit_demo", "fast_dev_run": False, "trained": True, "data": {"train": 1, "real": 0, "val": 1},
+         "metrics": {}, "precision": "32-true", "seconds": 1.0, "note": "x is not the paper's pretrained ViT-B/16"}
+    assert "not the paper's pretrained ViT-B/16" in _format(s)

@@ -249,6 +249,10 @@ def run_vit(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     ev = dict(c.get("eval_dataset") or {})
     if ev.get("_target_"):
         summary["eval"] = _evaluate({**c, "eval_dataset": ev}, vit.float(), list(dm.class_names), run_dir)
+    if model_cfg.arch != "vit_base_patch16_224" or not model_cfg.weights:
+        summary["note"] = (f"a {model_cfg.arch.split('_')[1]} ViT ({'random init' if not model_cfg.weights else 'weights ' + model_cfg.weights}, "
+                           f"{train_cfg.epochs} epochs) is not the paper's pretrained ViT-B/16; its accuracy is not "
+                           f"comparable to the paper's RGB-D ViT rows")
     summary["seconds"] = round(time.perf_counter() - t0, 3)
     atomic_write_text(run_dir / "vit_summary.json", json.dumps(summary, indent=2, sort_keys=True, default=str))
     print(_format(summary), flush=True)
@@ -262,6 +266,8 @@ def _format(s: Mapping[str, Any]) -> str:
              f"{'trained' if s.get('trained') else 'loaded'} "
              f"(train {s['data']['train']} crops incl. {s['data']['real']} real, val {s['data']['val']}), "
              f"val/acc {'n/a' if acc is None else f'{100 * acc:.2f} %'}, precision {s['precision']}"]
+    if s.get("note"):
+        lines.append(f"  note         {s['note']}")
     if s.get("model_dir"):
         lines.append(f"  model        {s['model_dir']}")
     if "eval" in s:
