@@ -100,13 +100,40 @@ def test_bad_keys_fail_naming_themselves(data, tmp_path):
 def test_app_as_subprocess(data, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
                THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
-    args = [sys.executable, "-c", "from thor2exp.cli import vit; vit()", f"dataset.root={data / 'lib'}",
+    args = [sys.executable, "-c", "from thor2exp.cli import vit; vit()", "-m", f"dataset.root={data / 'lib'}",
             f"cache_dir={data / 'cache'}", "experiment=vit_synthetic", "trainer.fast_dev_run=true",
-            "batch_size=2", "progress=false", *SMALL]
+            "batch_size=2", "progress=false", "seed=0,1", f"hydra.sweep.dir={tmp_path / 'sweep'}", *SMALL]
     p = subprocess.run(args, env=env, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert "thor2-vit vit_synthetic: fast_dev_run trained" in p.stdout
-    assert list((tmp_path / "out" / "vit_app").rglob("vit_summary.json"))
+    assert p.stdout.count("thor2-vit vit_synthetic: fast_dev_run trained") == 2
+    assert len(list((tmp_path / "sweep").rglob("vit_summary.json"))) == 2
+
+
+def test_sigint_keeps_the_epoch_checkpoint_and_a_rerun_resumes(data, tmp_path):
+    import signal
+    import time
+
+    env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    over = ["experiment=vit_synthetic", "train.epochs=15", "trainer.accelerator=cpu", "batch_size=4", *SMALL]
+    args = [sys.executable, "-c", "from thor2exp.cli import vit; vit()", f"dataset.root={data / 'lib'}",
+            f"cache_dir={data / 'cache'}", f"output_root={tmp_path / 'vit'}", "progress=false", "vit_model=tiny", *over]
+    ckpt = tmp_path / "vit" / "vit_synthetic" / "seed0" / "_work" / "last.ckpt"
+    p = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        t0 = time.time()
+        while not ckpt.is_file() and p.poll() is None and time.time() - t0 < 240:
+            time.sleep(0.2)
+        assert ckpt.is_file(), "no epoch checkpoint appeared"
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode != 0, out[-2000:]
+    assert ckpt.is_file() and not (ckpt.parent.parent / "model.json").is_file()
+    s = run_vit(_cfg(data, tmp_path, over), tmp_path / "rerun")
+    assert s["trained"] and s["resumed"] and (ckpt.parent.parent / "model.json").is_file() and not ckpt.exists()
 
 
 def test_demo_experiment_is_a_tiny_vit_and_says_so(tmp_path, monkeypatch):
