@@ -148,3 +148,22 @@ def test_demo_experiment_is_a_tiny_vit_and_says_so(tmp_path, monkeypatch):
     s = {"name": "vit_demo", "fast_dev_run": False, "trained": True, "data": {"train": 1, "real": 0, "val": 1},
          "metrics": {}, "precision": "32-true", "seconds": 1.0, "note": "x is not the paper's pretrained ViT-B/16"}
     assert "not the paper's pretrained ViT-B/16" in _format(s)
+
+
+def test_real_root_without_manifest_names_the_file(data, tmp_path):
+    from thor2exp.errors import DatasetError
+
+    (tmp_path / "empty").mkdir()
+    cfg = _cfg(data, tmp_path, ["experiment=vit_real20", f"real.root={tmp_path / 'empty'}",
+                                "trainer.fast_dev_run=true"])
+    with pytest.raises(DatasetError, match="manifest.yaml.*YCB image manifest"):
+        run_vit(cfg, tmp_path / "run")
+
+
+def test_precision_auto_is_bf16_mixed_with_cuda(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_precision("auto") == "bf16-mixed"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_precision("auto") == "32-true" and resolve_precision("16-mixed") == "16-mixed"
