@@ -202,8 +202,6 @@ def run_vit(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                                "data": dm.summary(), "precision": tk["precision"]}
     done = (out_dir / MODEL_JSON).is_file() and not fast
     if done:
-        from .vit_module import ViTModule as _M
-
         vit, meta = load_vit(out_dir)
         if meta.get("hparams") != json.loads(json.dumps(hparams)):
             raise ConfigError(f"{out_dir} holds a ViT trained with other settings; use another name= or delete it")
