@@ -1,6 +1,8 @@
 """ViT crop sources through the readers and the crop cache (data/crops.py): synthetic library, YCB real images,
 UW-IS-layout frames; splits equal to the descriptor DataModules'."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -112,3 +114,29 @@ def test_crop_dataset_over_numpy_sources_keeps_order():
     assert np.array_equal(rgb, np.stack([b[2], a[2], b[0]])) and np.array_equal(nrm[1], a[2, ::-1])
     x, n, y = ds.__getitems__([3, 0])
     assert x.shape == (2, 3, 8, 8) and y.tolist() == [0, 3]
+
+
+def test_eval_crops_from_ocid_through_its_reader(tmp_path):
+    from omegaconf import OmegaConf
+
+    from fabricate import make_ocid_tree
+    from thor2exp.data.frames import build_reader
+
+    fab = make_ocid_tree(tmp_path / "ocid", frames=2)
+    # the class map lies inside the OCID root: one outside it fails in FrameReader.shared_manifest (main's readers)
+    (tmp_path / "ocid" / "map.yaml").write_text("YCB10/table/top/cuboid/seq01: {3: mug, 4: bowl}\n"
+                                       "YCB10/floor/bottom/curved/seq02: {2: bowl, 3: mug}\n")
+    conf = Path(__file__).resolve().parents[1] / "conf" / "dataset" / "ocid_ycb10.yaml"
+    ds = OmegaConf.to_container(OmegaConf.merge(OmegaConf.load(conf), {
+        "root": str(tmp_path / "ocid"), "class_map": str(tmp_path / "ocid" / "map.yaml"),
+        "intrinsics": fab["intrinsics"].to_dict()}))
+    dm = CropEvalDataModule(ds, str(tmp_path / "cache"), crops=CROPS)
+    dm.prepare_data()
+    dm.setup()
+    assert len(dm.records) == 6 and dm.skips.total == 0
+    r = dm.records[-1]
+    frame = build_reader(ds).load(r.frame_id)
+    want = make_crop(frame.rgb, frame.depth_m, frame.mask(r.instance_id), frame.intrinsics, crop_params(CROPS))
+    rgb, normals = dm.dataset.images([r.index])
+    assert np.array_equal(rgb[0], want.rgb) and np.array_equal(normals[0], want.normals)
+    assert (want.normals.reshape(-1, 3).max(1) > 0).mean() > 0.5  # OCID depth is dense: most pixels have normals
