@@ -40,10 +40,10 @@ def _cfg(data, tmp, overrides):
         return compose("vit_app", base + list(overrides))
 
 
-@pytest.mark.parametrize("experiment", ["vit_synthetic", "vit_real20", "vit_real100"])
+@pytest.mark.parametrize("experiment", ["vit_synthetic", "vit_real20", "vit_real100", "vit_demo"])
 def test_fast_dev_run_per_experiment(data, tmp_path, experiment):
     over = [f"experiment={experiment}", "trainer.fast_dev_run=true"]
-    if experiment != "vit_synthetic":
+    if experiment in ("vit_real20", "vit_real100"):
         over.append(f"real.root={data / 'ycb'}")
     else:
         over += ["eval_dataset._target_=uwis", f"eval_dataset.root={data / 'scenes'}"]
@@ -52,11 +52,11 @@ def test_fast_dev_run_per_experiment(data, tmp_path, experiment):
     s = run_vit(cfg, tmp_path / "run")
     assert s["fast_dev_run"] and s["model_dir"] is None and not any((tmp_path / "vit").rglob("model.json"))
     assert np.isfinite(s["metrics"]["train/loss"])
-    want_real = {"vit_synthetic": 0, "vit_real20": 2, "vit_real100": 10}[experiment]
+    want_real = {"vit_synthetic": 0, "vit_real20": 2, "vit_real100": 10, "vit_demo": 0}[experiment]
     assert s["data"]["real"] == want_real
     assert s["precision"] == resolve_precision("auto")
     assert "not the paper's pretrained ViT-B/16" in s["note"]
-    if experiment == "vit_synthetic":
+    if experiment in ("vit_synthetic", "vit_demo"):
         e = s["eval"]
         assert e["objects"] == 2 and e["unknown_class"] == 1  # mug is no class of the library
         rows = list(csv.DictReader((tmp_path / "run" / "vit_predictions.csv").read_text().splitlines()))
