@@ -1,7 +1,8 @@
 """Lightning DataModules over the crop cache (:mod:`thor2exp.data.crops`): ViT training crops with the descriptor
 DataModules' split (plus optional real YCB crops) and the evaluated objects of a frame dataset.
 
-Kept apart from the stages so that cache worker processes (which unpickle the stages) do not import Lightning.
+Kept apart from the stages, which import no Lightning themselves (``thor2exp.models``' package ``__init__``, which
+the crop geometry's import runs, currently imports the MLP training module and with it Lightning).
 """
 
 from __future__ import annotations
