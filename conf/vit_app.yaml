@@ -5,6 +5,7 @@
 #   thor2-vit experiment=vit_synthetic dataset.root=... eval_dataset._target_=uwis eval_dataset.root=/data/uwis
 #   thor2-vit -m experiment=vit_synthetic,vit_real20,vit_real100 dataset.root=... real.root=... seed=0,1,2
 defaults:
+  - paths: default
   - dataset@dataset: synthetic
   - vit_model: base
   - hydra: default
@@ -12,8 +13,8 @@ defaults:
   - experiment: null
 
 name: vit                  # experiment name: the output folder <output_root>/<name>/seed<seed>
-output_root: ${oc.env:THOR2EXP_OUTPUTS,outputs}/vit
-cache_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/cache   # crop entries (vit_crops_*) live beside the descriptor ones
+output_root: ${paths.output_root}/vit   # model folders <output_root>/<name>/seed<seed>/
+cache_dir: ${paths.cache_dir}   # crop entries (vit_crops_*) live beside the descriptor ones
 seed: 0                    # lightning.seed_everything (shuffles, drop path); initial weights: model.init_seed
 view_set: all              # training views of the synthetic library: front | side | top | all
 objects: null              # library objects (null = all)

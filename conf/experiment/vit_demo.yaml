@@ -6,10 +6,10 @@ defaults:
   - override /vit_model: tiny
 name: vit_demo
 dataset:
-  root: ${oc.env:THOR2EXP_OUTPUTS,outputs}/default/views
+  root: ${paths.output_root}/default/views
 eval_dataset:
   _target_: uwis
-  root: ${oc.env:THOR2EXP_OUTPUTS,outputs}/default/scenes
+  root: ${paths.output_root}/default/scenes
 train:
   epochs: 3
   warmup_epochs: 1.0

@@ -155,12 +155,12 @@ def main(cfg: DictConfig) -> None:
     run_app("thor2-main", run_main, cfg, ("data_root", "cache_dir"))
 
 
-@hydra.main(config_path=CONF_DIR, config_name="vit_app", version_base="1.3")
+@hydra.main(config_path=CONF_PATH, config_name="vit_app", version_base="1.3")
 def vit(cfg: DictConfig) -> None:
     """Train / evaluate the RGB-D ViT baseline on crops (thor2-vit, docs/vit.md)."""
     from thor2exp.models.vit_app import run_vit
 
-    run_vit(cfg, _run_dir())
+    run_app("thor2-vit", run_vit, cfg, ("output_root", "cache_dir"))
 
 
 def cache() -> None:

@@ -34,7 +34,7 @@ from ..runinfo import atomic_write_text, git_commit, write_run_info
 __all__ = ["run_vit", "load_vit", "resolve_precision", "MODEL_FILE", "MODEL_JSON"]
 
 MODEL_FILE, MODEL_JSON = "model.safetensors", "model.json"
-_APP_KEYS = ("dataset", "model", "hydra", "name", "output_root", "cache_dir", "seed", "view_set", "objects", "real",
+_APP_KEYS = ("paths", "dataset", "model", "hydra", "name", "output_root", "cache_dir", "seed", "view_set", "objects", "real",
              "eval_dataset", "crops", "split", "train", "trainer", "logger", "batch_size", "eval_batch_size",
              "num_workers", "prepare_workers", "progress", "strict")
 _TRAINER_KEYS = ("accelerator", "devices", "strategy", "precision", "deterministic", "log_every_n_steps",
@@ -161,6 +161,7 @@ def run_vit(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     c = dict(to_plain(cfg) or {})
     c.pop("hydra", None)
+    c.pop("paths", None)
     require_keys(c, _APP_KEYS, "vit_app")
     dataset = dict(c.get("dataset") or {})
     if dataset.get("root") in (None, "", "???"):
