@@ -37,7 +37,7 @@ def test_keras_batchnorm_momentum_and_eps():
     # Keras BatchNormalization(momentum=0.99): moving = 0.99 * moving + 0.01 * batch statistic
     assert torch.allclose(bn.running_mean, 0.01 * h.mean(0), atol=1e-6)
     assert torch.allclose(bn.running_var, 0.99 * 1.0 + 0.01 * h.var(0, unbiased=True), atol=1e-5)
-    t = ThorMLP(8, 3, {"defaults": "torch"})
+    t = ThorMLP(8, 3, {"preset": "torch"})
     assert t.norms[0].eps == 1e-5 and t.norms[0].momentum == pytest.approx(0.1) and t.params.loss == "logits"
 
 
@@ -52,7 +52,7 @@ def test_glorot_uniform_init_and_zero_bias_and_seeded():
     again = ThorMLP(2048, 17, seed=3)
     other = ThorMLP(2048, 17, seed=4)
     assert torch.equal(again.linears[0].weight, w) and not torch.equal(other.linears[0].weight, w)
-    t = ThorMLP(2048, 17, {"defaults": "torch"}, seed=3)
+    t = ThorMLP(2048, 17, {"preset": "torch"}, seed=3)
     assert float(t.linears[0].bias.abs().max()) > 0 and float(t.linears[0].weight.abs().max()) <= 1 / math.sqrt(2048)
 
 
@@ -67,8 +67,8 @@ def test_forward_shapes_dropout_and_unknown_keys():
     assert not torch.equal(a, b)  # train: dropout masks differ per call
     with pytest.raises(ConfigError, match="hiden"):
         ThorMLP(16, 4, {"hiden": [3]})
-    with pytest.raises(ConfigError, match="defaults"):
-        MLPParams(defaults="tf")
+    with pytest.raises(ConfigError, match="preset"):
+        MLPParams(preset="tf")
 
 
 def test_clipped_categorical_crossentropy_is_keras():
@@ -99,7 +99,7 @@ def _batches(n_batches: int, bs: int, dim: int, n_classes: int, seed: int = 0):
     return out
 
 
-@pytest.mark.parametrize("impl", ["foreach", "for_loop"])
+@pytest.mark.parametrize("impl", ["fused", "foreach", "for_loop"])
 def test_group_trains_each_model_exactly_as_alone(impl):
     per, layers, k = 24, [1, 2, 3], 4
     tp = TrainParams(optimizer_impl=impl)

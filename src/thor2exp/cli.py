@@ -51,3 +51,11 @@ def main(cfg: DictConfig) -> None:
     from thor2exp.app import run_main
 
     run_main(cfg, _run_dir())
+
+
+@hydra.main(config_path=CONF_DIR, config_name="train_app", version_base="1.3")
+def train(cfg: DictConfig) -> None:
+    """Train the M1 / M2 view-set model libraries (thor2-train)."""
+    from thor2exp.models.app import run_train
+
+    run_train(cfg, _run_dir())

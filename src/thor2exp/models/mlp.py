@@ -3,11 +3,11 @@
 Architecture: input D = 1024·l (M1, TOPS) or l·(1024 + n_c·n_s) (M2, TOPS2) -> Dense 512 -> BN -> ReLU ->
 Dropout 0.2 -> Dense 256 -> ... -> Dense 64 -> BN -> ReLU -> Dropout 0.2 -> Dense n_classes -> BN -> softmax.
 
-``MLPParams(defaults="keras")`` (the default) reproduces the Keras 2 settings of the reference: glorot-uniform
+``MLPParams(preset="keras")`` (the default) reproduces the Keras 2 settings of the reference: glorot-uniform
 weights and zero biases, BatchNormalization(momentum=0.99, epsilon=1e-3) -- which is PyTorch
 ``momentum=0.01`` (PyTorch updates ``running = (1 - m)·running + m·batch``, Keras
 ``running = m·running + (1 - m)·batch``) -- and the clipped categorical cross-entropy on probabilities.
-``defaults="torch"`` gives PyTorch's own defaults (Kaiming-uniform Linear init, BN momentum 0.1 / eps 1e-5,
+``preset="torch"`` gives PyTorch's own defaults (Kaiming-uniform Linear init, BN momentum 0.1 / eps 1e-5,
 cross-entropy on the BN outputs taken as logits).
 
 Dropout draws its masks from a ``torch.Generator`` owned by the model (seeded from the model's own seed), so
@@ -48,7 +48,7 @@ class MLPParams:
     hidden: widths of the hidden Dense layers (THOR 512, 256, 128, 64).
     dropout: dropout rate after every hidden block (THOR 0.2).
     output_bn: BatchNormalization after the last Dense, before the softmax (THOR: yes).
-    defaults: ``keras`` (the reference) or ``torch``; fills every setting below that is None.
+    preset: ``keras`` (the reference) or ``torch``; fills every setting below that is None.
     init: ``glorot_uniform`` (zero bias; Keras Dense) or ``torch`` (``nn.Linear.reset_parameters``).
     bn_momentum: PyTorch convention (weight of the new batch): Keras momentum 0.99 = 0.01 here.
     bn_eps: BatchNorm epsilon (Keras 1e-3, PyTorch 1e-5).
@@ -60,7 +60,7 @@ class MLPParams:
     hidden: tuple[int, ...] = (512, 256, 128, 64)
     dropout: float = 0.2
     output_bn: bool = True
-    defaults: str = "keras"
+    preset: str = "keras"
     init: str | None = None
     bn_momentum: float | None = None
     bn_eps: float | None = None
@@ -68,9 +68,9 @@ class MLPParams:
     clip_eps: float = 1e-7
 
     def __post_init__(self) -> None:
-        if self.defaults not in DEFAULT_PRESETS:
-            raise ConfigError(f"model.defaults={self.defaults!r}: choose one of {list(DEFAULT_PRESETS)}")
-        for k, v in DEFAULT_PRESETS[self.defaults].items():
+        if self.preset not in DEFAULT_PRESETS:
+            raise ConfigError(f"model.preset={self.preset!r}: choose one of {list(DEFAULT_PRESETS)}")
+        for k, v in DEFAULT_PRESETS[self.preset].items():
             if getattr(self, k) is None:
                 object.__setattr__(self, k, v)
         if self.init not in INITS:
@@ -94,7 +94,7 @@ class MLPParams:
 
     def to_dict(self) -> dict[str, Any]:
         return {"hidden": list(self.hidden), "dropout": float(self.dropout), "output_bn": bool(self.output_bn),
-                "defaults": self.defaults, "init": self.init, "bn_momentum": float(self.bn_momentum),
+                "preset": self.preset, "init": self.init, "bn_momentum": float(self.bn_momentum),
                 "bn_eps": float(self.bn_eps), "loss": self.loss, "clip_eps": float(self.clip_eps)}
 
 

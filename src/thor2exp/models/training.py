@@ -41,7 +41,8 @@ class TrainParams:
     epochs: THOR 100.
     adam_betas, adam_eps: Adam settings (Keras ε = 1e-7; PyTorch's default 1e-8).
     weights: ``last`` (THOR: the final epoch) or ``best`` (each model's best validation accuracy).
-    optimizer_impl: ``foreach`` | ``fused`` | ``for_loop`` (PyTorch Adam implementations; same maths).
+    optimizer_impl: ``fused`` | ``foreach`` | ``for_loop`` (PyTorch Adam implementations; same maths; fused is
+        the fastest on CPU).
     """
 
     lr: float = 1e-2
@@ -51,7 +52,7 @@ class TrainParams:
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-7
     weights: str = "last"
-    optimizer_impl: str = "foreach"
+    optimizer_impl: str = "fused"
 
     def __post_init__(self) -> None:
         if not (self.lr > 0 and self.lr_decayed > 0 and self.adam_eps > 0):
@@ -88,18 +89,18 @@ def make_optimizer(parameters, params: TrainParams) -> torch.optim.Adam:
 
 
 class LibraryModule(L.LightningModule):
-    """The models l ∈ ``layers`` of one (family, view set), trained together (one model: ``layers=[l]``).
+    """The models l ∈ ``layers`` of one (family, view set), trained together (one model: ``layer_counts=[l]``).
 
     Parameters (plain values only; ``save_hyperparameters`` records them in every checkpoint)
     ----------
     per_layer_dim: inputs per layer (M1 1024; M2 1024 + n_c·n_s).
-    layers: the layer counts l of the models (e.g. [1, ..., 7]).
+    layer_counts: the layer counts l of the models (e.g. [1, ..., 7]).
     n_classes: number of classes; class_names: their names in class-id order (recorded, optional).
     model: :class:`MLPParams` fields; train: :class:`TrainParams` fields.
     seed: the training seed (initial weights and dropout of model l come from ``model_seed(seed, l)``).
     """
 
-    def __init__(self, per_layer_dim: int, layers: Sequence[int], n_classes: int,
+    def __init__(self, per_layer_dim: int, layer_counts: Sequence[int], n_classes: int,
                  class_names: Sequence[str] | None = None, model: Mapping[str, Any] | None = None,
                  train: Mapping[str, Any] | None = None, seed: int = 0):
         super().__init__()
@@ -107,7 +108,7 @@ class LibraryModule(L.LightningModule):
         self.save_hyperparameters()
         self.model_params = MLPParams.from_config(model)
         self.train_params = TrainParams.from_config(train)
-        self.group = ModelGroup(per_layer_dim, list(layers), int(n_classes), self.model_params, seed=int(seed))
+        self.group = ModelGroup(per_layer_dim, list(layer_counts), int(n_classes), self.model_params, seed=int(seed))
         self.layers = list(self.group.layers)
         self.class_names = None if class_names is None else [str(c) for c in class_names]
         n = len(self.layers)

@@ -1,0 +1,291 @@
+"""The ``thor2-train`` app: THOR's M1 (TOPS) / M2 (TOPS2) view-set libraries (spec §5), resumably.
+
+``thor2exp.cli.train`` (Hydra, ``config_name="train_app"``) calls :func:`run_train`; tests call it in-process
+with a composed config. For every (family, view set) of ``family`` × ``view_set``:
+
+1. :func:`thor2exp.models.data.library_data` prepares (or only loads, ``prepare=false``) the descriptor cache
+   and sets up X_Lmax (L_max = the library's largest layer count, as the reference);
+2. the models l = 1..L_max (or ``layers``) whose folder ``<library_dir>/<family>/<view_set>/L<l>/`` is
+   complete are skipped (after checking that they were trained on this data: descriptor and colour-network
+   keys, seed); the rest train side by side in one pass over the data (``group=true``) or one at a time;
+3. every epoch a checkpoint goes to ``<library_dir>/<family>/<view_set>/_work/<run>/last.ckpt``; a rerun
+   after a crash or kill resumes from it; a finished run writes the model folders
+   (:mod:`thor2exp.models.library`) and deletes its checkpoint.
+
+Logs go to the run folder (``logger=csv`` the default, ``logger=wandb`` offline unless configured).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from ..config import to_plain
+from ..errors import ConfigError, require_keys
+from ..runinfo import atomic_write_text, git_commit, write_run_info
+from .data import FAMILIES, LibraryData, library_data
+from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model
+from .mlp import MLPParams
+from .training import LibraryModule, TrainParams
+
+__all__ = ["run_train", "TRAINER_NAMES", "LOGGER_NAMES", "build_trainer_kwargs", "build_logger"]
+
+_APP_KEYS = ("dataset", "descriptor", "colornet", "model", "train", "trainer", "logger", "hydra", "family",
+             "view_set", "layers", "library_dir", "cache_dir", "seed", "split", "batch_size", "num_workers", "group",
+             "prepare", "prepare_workers", "progress", "checkpoint_every_n_epochs")
+TRAINER_NAMES = ("default", "gpu", "ddp")
+_TRAINER_KEYS = ("name", "accelerator", "devices", "strategy", "num_nodes", "precision", "deterministic",
+                 "log_every_n_steps", "limit_train_batches", "limit_val_batches", "check_val_every_n_epoch",
+                 "benchmark", "enable_model_summary")
+LOGGER_NAMES = ("csv", "wandb", "none")
+_LOGGER_KEYS = {"csv": ("name",), "none": ("name",),
+                "wandb": ("name", "project", "mode", "entity", "group", "tags")}
+VIEW_SETS = ("front", "side", "top")
+
+
+def _as_list(value: Any, allowed: Sequence[str], key: str) -> list[str]:
+    vals = [value] if isinstance(value, str) else list(value or [])
+    if not vals:
+        raise ConfigError(f"train_app.{key}: empty; choose from {list(allowed)}")
+    bad = [v for v in vals if v not in allowed]
+    if bad:
+        raise ConfigError(f"train_app.{key}={bad}: choose from {list(allowed)}")
+    return [str(v) for v in vals]
+
+
+def build_trainer_kwargs(trainer: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``L.Trainer`` keyword arguments from the ``trainer`` config group (``name`` ∈ default | gpu | ddp)."""
+    t = dict(to_plain(trainer) or {"name": "default"})
+    name = t.get("name", "default")
+    if name not in TRAINER_NAMES:
+        raise ConfigError(f"trainer.name={name!r}: unknown trainer; choose one of {list(TRAINER_NAMES)} "
+                          f"(conf/trainer/<name>.yaml)")
+    require_keys(t, _TRAINER_KEYS, f"trainer ({name})")
+    t.pop("name")
+    return t
+
+
+def build_logger(logger: Mapping[str, Any] | None, save_dir: Path, run_name: str):
+    """A Lightning logger writing inside ``save_dir`` (the run folder), or None for ``logger=none``."""
+    c = dict(to_plain(logger) or {"name": "csv"})
+    name = c.get("name", "csv")
+    if name not in LOGGER_NAMES:
+        raise ConfigError(f"logger.name={name!r}: unknown logger; choose one of {list(LOGGER_NAMES)} "
+                          f"(conf/logger/<name>.yaml)")
+    require_keys(c, _LOGGER_KEYS[name], f"logger ({name})")
+    if name == "none":
+        return None
+    if name == "csv":
+        from lightning.pytorch.loggers import CSVLogger
+
+        return CSVLogger(save_dir=str(save_dir), name="csv", version=run_name)
+    from lightning.pytorch.loggers import WandbLogger
+
+    mode = c.get("mode", "offline")
+    if mode not in ("offline", "online", "disabled"):
+        raise ConfigError(f"logger.mode={mode!r}: choose offline (default), online or disabled")
+    wdir = Path(save_dir) / "wandb"
+    wdir.mkdir(parents=True, exist_ok=True)
+    return WandbLogger(save_dir=str(save_dir), dir=str(save_dir), project=c.get("project") or "thor2exp",
+                       name=run_name, mode=mode, entity=c.get("entity"), group=c.get("group"),
+                       tags=list(c.get("tags") or []) or None)
+
+
+class _EpochCheckpoint:
+    """Lightning callback: ``last.ckpt`` after every n-th epoch, written through a temporary file."""
+
+    def __new__(cls, path: Path, every: int):
+        import lightning as L
+
+        class EpochCheckpoint(L.Callback):
+            def on_train_epoch_end(self, trainer, pl_module):
+                if (trainer.current_epoch + 1) % every and trainer.current_epoch + 1 != trainer.max_epochs:
+                    return
+                tmp = path.with_name(path.name + ".tmp")
+                trainer.save_checkpoint(str(tmp))
+                if trainer.is_global_zero:
+                    os.replace(tmp, path)
+                trainer.strategy.barrier("thor2exp-checkpoint")
+
+        return EpochCheckpoint()
+
+
+def _finished(folder: Path, data: LibraryData, seed: int) -> bool:
+    """Whether ``folder`` holds a finished model of this data and seed (raises when it holds another's)."""
+    if not (folder / MODEL_JSON).is_file():
+        return False
+    info = read_model_json(folder)
+    check_keys(info, data.descriptor_key, data.colornet_key, str(folder))
+    if int(info.get("seed", -1)) != int(seed):
+        raise ConfigError(f"{folder}: trained with seed {info.get('seed')}, this run has seed={seed}; use another "
+                          f"library_dir (the default one includes the seed) or delete the folder")
+    return True
+
+
+def _run_name(layers: Sequence[int]) -> str:
+    return f"L{layers[0]}" if len(layers) == 1 else f"L{layers[0]}-L{layers[-1]}" if list(layers) == list(
+        range(layers[0], layers[-1] + 1)) else "L" + "_".join(map(str, layers))
+
+
+def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run_dir: Path, lib_dir: Path,
+                 bar) -> list[dict[str, Any]]:
+    import lightning as L
+
+    family, view_set, seed = data.family, data.view_set, int(c["seed"])
+    name = _run_name(layers)
+    work = lib_dir / family / view_set / "_work" / name
+    work.mkdir(parents=True, exist_ok=True)
+    ckpt = work / "last.ckpt"
+    model_cfg, train_cfg = MLPParams.from_config(c.get("model")), TrainParams.from_config(c.get("train"))
+    hparams = dict(per_layer_dim=data.per_layer_dim, layer_counts=layers, n_classes=data.n_classes,
+                   class_names=list(data.class_names), model=model_cfg.to_dict(), train=train_cfg.to_dict(),
+                   seed=seed)
+    resume = ckpt.is_file()
+    if resume:
+        import torch
+
+        saved = torch.load(str(ckpt), map_location="cpu", weights_only=False).get("hyper_parameters", {})
+        if {k: saved.get(k) for k in hparams} != json.loads(json.dumps(hparams)):
+            raise ConfigError(f"{ckpt}: the interrupted run had other settings than this one; delete {work} to "
+                              f"start these models afresh")
+    L.seed_everything(seed, workers=True, verbose=False)
+    module = LibraryModule(**hparams)
+    logger = build_logger(c.get("logger"), run_dir / "logs" / family / view_set, name)
+    trainer = L.Trainer(max_epochs=train_cfg.epochs, logger=logger if logger is not None else False,
+                        callbacks=[_EpochCheckpoint(ckpt, int(c.get("checkpoint_every_n_epochs", 1)))],
+                        enable_checkpointing=False, num_sanity_val_steps=0, default_root_dir=str(work),
+                        enable_progress_bar=bool(c.get("progress", True)),
+                        **build_trainer_kwargs(c.get("trainer")))
+    t0 = time.perf_counter()
+    trainer.fit(module, datamodule=data.datamodule, ckpt_path=str(ckpt) if resume else None)
+    if logger is not None and hasattr(logger, "experiment") and type(logger).__name__ == "WandbLogger":
+        logger.experiment.finish()
+    if trainer.interrupted or trainer.current_epoch < train_cfg.epochs:
+        raise KeyboardInterrupt(f"training of {family}/{view_set}/{name} was interrupted at epoch "
+                                f"{trainer.current_epoch}; rerun to resume from {ckpt}")
+    seconds = time.perf_counter() - t0
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    out = []
+    if trainer.is_global_zero:
+        commit = git_commit()
+        for i, v in enumerate(layers):
+            m = module.group.models[i]
+            final = {f"{split}/{what}": metrics.get(f"{split}/{what}/L{v}")
+                     for split in ("train", "val") for what in ("loss", "acc")}
+            if train_cfg.weights == "best":
+                final.update({"best_val/acc": module.best_acc[i], "best_epoch": module.best_epoch[i]})
+            info = {"family": family, "view_set": view_set, "layers": v, "descriptor": data.kind,
+                    "architecture": m.architecture(), "class_names": list(data.class_names),
+                    "input_dim": m.input_dim, "per_layer_dim": data.per_layer_dim, "max_layers": data.max_layers,
+                    "descriptor_key": data.descriptor_key, "colornet_key": data.colornet_key,
+                    "cache_path": data.cache_path, "seed": seed, "model_seed": m.seed, "split": c.get("split"),
+                    "train": train_cfg.to_dict(), "batch_size": int(c["batch_size"]), "epochs": trainer.current_epoch,
+                    "weights": train_cfg.weights, "git": commit, "metrics": final, "resumed": resume,
+                    "trained_with": list(layers), "seconds": round(seconds, 3), "nonfinite_replaced": data.nonfinite,
+                    "samples": {"train": len(data.datamodule.train_set), "val": len(data.datamodule.val_set)}}
+            save_model(model_dir(lib_dir, family, view_set, v), module.final_state(v), info)
+            out.append({"family": family, "view_set": view_set, "layers": v, "metrics": final})
+        ckpt.unlink(missing_ok=True)
+    trainer.strategy.barrier("thor2exp-export")
+    if bar is not None:
+        bar.update(len(layers))
+    return out
+
+
+def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
+    """Train (or skip / resume) every model of ``family`` × ``view_set`` × l; return and write the summary."""
+    t0 = time.perf_counter()
+    c = dict(to_plain(cfg) or {})
+    c.pop("hydra", None)
+    require_keys(c, _APP_KEYS, "train_app")
+    for key in ("dataset", "library_dir", "cache_dir"):
+        if c.get(key) in (None, "", "???"):
+            raise ConfigError(f"train_app.{key}: required (e.g. {key}=...)")
+    dataset = dict(c["dataset"])
+    if dataset.get("root") in (None, "", "???"):
+        raise ConfigError("dataset.root: set the synthetic view library, e.g. dataset.root=outputs/default/views")
+    families = _as_list(c.get("family"), tuple(FAMILIES), "family")
+    view_sets = _as_list(c.get("view_set"), VIEW_SETS, "view_set")
+    seed = c.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"train_app.seed={seed!r}: a non-negative integer")
+    build_trainer_kwargs(c.get("trainer"))  # fail early on a bad trainer / logger config
+    build_logger_check = dict(to_plain(c.get("logger")) or {"name": "csv"})
+    if build_logger_check.get("name", "csv") not in LOGGER_NAMES:
+        raise ConfigError(f"logger.name={build_logger_check.get('name')!r}: unknown logger; choose one of "
+                          f"{list(LOGGER_NAMES)} (conf/logger/<name>.yaml)")
+    MLPParams.from_config(c.get("model"))
+    TrainParams.from_config(c.get("train"))
+    run_dir, lib_dir = Path(run_dir), Path(c["library_dir"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rank = int(os.environ.get("LOCAL_RANK", os.environ.get("RANK", "0")))
+    if rank == 0:
+        write_run_info(run_dir, c)
+    colornet = c.get("colornet")
+    if "m2" in families and not colornet:
+        raise ConfigError("family m2 (TOPS2) needs a colour network: keep colornet=default (or another) in the config")
+
+    # Resolve every job before training anything (all DDP ranks see the same skip decisions).
+    jobs: list[tuple[LibraryData, list[int], list[int]]] = []
+    for family in families:
+        for view_set in view_sets:
+            data = library_data(family, view_set, dataset["root"], c["cache_dir"], descriptor=c.get("descriptor"),
+                                colornet=colornet, split=c.get("split"), batch_size=int(c.get("batch_size", 32)),
+                                seed=seed, num_workers=int(c.get("num_workers", 0)),
+                                prepare=bool(c.get("prepare", True)), prepare_workers=int(c.get("prepare_workers", 1)),
+                                progress=bool(c.get("progress", True)) and rank == 0)
+            want = list(range(1, data.max_layers + 1)) if c.get("layers") is None else [int(v) for v in c["layers"]]
+            if any(v < 1 for v in want):
+                raise ConfigError(f"train_app.layers={want}: layer counts start at 1")
+            done = [v for v in want if _finished(model_dir(lib_dir, family, view_set, v), data, seed)]
+            jobs.append((data, want, [v for v in want if v not in done]))
+    n_todo = sum(len(t) for _, _, t in jobs)
+    bar = None
+    if rank == 0 and bool(c.get("progress", True)):
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_todo, desc="models", unit="model", position=0, leave=True)
+    trained: list[dict[str, Any]] = []
+    try:
+        for data, want, todo in jobs:
+            if not todo:
+                continue
+            groups = [todo] if bool(c.get("group", True)) else [[v] for v in todo]
+            for layers in groups:
+                trained += _train_group(data, layers, c, run_dir, lib_dir, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    summary = {
+        "library_dir": str(lib_dir),
+        "jobs": [{"family": d.family, "view_set": d.view_set, "max_layers": d.max_layers, "layers": w,
+                  "skipped": [v for v in w if v not in t], "trained": t, "descriptor_key": d.descriptor_key,
+                  "colornet_key": d.colornet_key, "nonfinite_replaced": d.nonfinite,
+                  "samples": d.summary.get("samples"), "missing_samples": d.summary.get("missing")}
+                 for d, w, t in jobs],
+        "trained": trained,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    if rank == 0:
+        atomic_write_text(run_dir / "train_summary.json", json.dumps(summary, indent=2, sort_keys=True, default=str))
+        print(_format_summary(summary), flush=True)
+    return summary
+
+
+def _format_summary(s: Mapping[str, Any]) -> str:
+    lines = ["thor2-train summary", f"  library      {s['library_dir']}"]
+    for j in s["jobs"]:
+        lines.append(f"  {j['family']}/{j['view_set']:<6} L_max={j['max_layers']} trained {j['trained'] or '-'} "
+                     f"skipped {j['skipped'] or '-'}  samples {j['samples']} (missing {j['missing_samples']}), "
+                     f"non-finite values replaced {j['nonfinite_replaced']}")
+    for t in s["trained"]:
+        m = t["metrics"]
+        acc = m.get("val/acc")
+        lines.append(f"  {t['family']}/{t['view_set']}/L{t['layers']}: val/acc "
+                     f"{'n/a' if acc is None else f'{100 * acc:.2f} %'}")
+    lines.append(f"  seconds      {s['seconds']:.1f}")
+    return "\n".join(lines)

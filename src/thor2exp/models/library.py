@@ -1,0 +1,172 @@
+"""Model folders on disk and :class:`ModelLibrary`, which rebuilds every model without Hydra.
+
+Layout (one folder per model; written to a temporary folder and renamed into place, so a folder either is
+complete or does not exist)::
+
+    <library_dir>/<family>/<view_set>/L<l>/weights.safetensors   the ThorMLP state dict (safetensors: no pickle)
+    <library_dir>/<family>/<view_set>/L<l>/model.json            format, architecture, class names in order,
+                                                                  input size, descriptor cache key, colour
+                                                                  network key, seed, recipe, git commit,
+                                                                  final metrics, tensor shapes
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import torch
+
+from ..errors import ConfigError
+from ..runinfo import atomic_write_text
+from .mlp import ThorMLP
+
+__all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION", "WEIGHTS_FILE", "MODEL_JSON", "model_dir", "save_model",
+           "load_model", "read_model_json", "check_keys", "LoadedModel", "ModelLibrary"]
+
+MODEL_FORMAT = "thor2exp.model"
+MODEL_FORMAT_VERSION = 1
+WEIGHTS_FILE = "weights.safetensors"
+MODEL_JSON = "model.json"
+
+
+def model_dir(library_dir: str | Path, family: str, view_set: str, layers: int) -> Path:
+    return Path(library_dir) / family / view_set / f"L{int(layers)}"
+
+
+def save_model(folder: str | Path, state: Mapping[str, torch.Tensor], info: Mapping[str, Any]) -> Path:
+    """Write ``weights.safetensors`` + ``model.json`` into a temporary sibling and rename it to ``folder``."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = folder.parent / f".{folder.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+    save_file(tensors, str(tmp / WEIGHTS_FILE), metadata={"format": MODEL_FORMAT})
+    doc = dict(info, format=MODEL_FORMAT, format_version=MODEL_FORMAT_VERSION, weights=WEIGHTS_FILE,
+               tensors={k: {"shape": list(v.shape), "dtype": str(v.dtype).replace("torch.", "")}
+                        for k, v in tensors.items()})
+    atomic_write_text(tmp / MODEL_JSON, json.dumps(doc, indent=2, sort_keys=True, default=str))
+    if folder.exists():
+        shutil.rmtree(folder)
+    os.replace(tmp, folder)
+    return folder
+
+
+def read_model_json(folder: str | Path) -> dict[str, Any]:
+    path = Path(folder) / MODEL_JSON
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise ConfigError(f"{path}: no model.json; this is not a model folder (train it with thor2-train)") from e
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{path}: unreadable model.json ({e}); delete the folder and train the model again") from e
+    if doc.get("format") != MODEL_FORMAT or doc.get("format_version") != MODEL_FORMAT_VERSION:
+        raise ConfigError(f"{path}: format {doc.get('format')} v{doc.get('format_version')}, expected "
+                          f"{MODEL_FORMAT} v{MODEL_FORMAT_VERSION}; retrain the model")
+    return doc
+
+
+def check_keys(info: Mapping[str, Any], descriptor_key: str | None, colornet_key: str | None, where: str) -> None:
+    """Raise :class:`ConfigError` naming both keys when a model was trained on other descriptors."""
+    for name, have in (("descriptor_key", descriptor_key), ("colornet_key", colornet_key)):
+        if info.get(name) != have:
+            raise ConfigError(f"{where}: the model was trained with {name} {info.get(name)!r} but the data has "
+                              f"{name} {have!r}; use a library trained on this data (or retrain: delete {where})")
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A rebuilt model (eval mode) and its ``model.json``."""
+
+    model: ThorMLP
+    info: Mapping[str, Any]
+    path: Path
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        return tuple(self.info["class_names"])
+
+    @property
+    def layers(self) -> int:
+        return int(self.info["layers"])
+
+
+def load_model(folder: str | Path) -> LoadedModel:
+    """Rebuild the ThorMLP of a model folder; its weights must match ``model.json`` tensor by tensor."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    doc = read_model_json(folder)
+    arch = doc["architecture"]
+    model = ThorMLP(int(arch["input_dim"]), int(arch["n_classes"]), arch["params"], seed=int(doc.get("model_seed", 0)))
+    wpath = folder / doc.get("weights", WEIGHTS_FILE)
+    try:
+        state = load_file(str(wpath))
+    except (OSError, SafetensorError) as e:
+        raise ConfigError(f"{wpath}: unreadable weights ({e}); delete {folder} and train the model again") from e
+    expect = model.state_dict()
+    recorded = doc.get("tensors", {})
+    for name, t in expect.items():
+        if name not in state:
+            raise ConfigError(f"{wpath}: no tensor {name!r}; the weights do not belong to the architecture in "
+                              f"{folder / MODEL_JSON}")
+        shp = list(state[name].shape)
+        if shp != list(t.shape) or (name in recorded and recorded[name]["shape"] != shp):
+            raise ConfigError(f"{wpath}: tensor {name!r} has shape {shp}, but {folder / MODEL_JSON} describes "
+                              f"{list(t.shape)} (recorded {recorded.get(name, {}).get('shape')}); the folder is "
+                              f"inconsistent, delete it and train the model again")
+    extra = sorted(set(state) - set(expect))
+    if extra:
+        raise ConfigError(f"{wpath}: unexpected tensors {extra[:5]}; they do not belong to the architecture in "
+                          f"{folder / MODEL_JSON}")
+    model.load_state_dict(state)
+    model.eval()
+    return LoadedModel(model=model, info=doc, path=folder)
+
+
+class ModelLibrary:
+    """Every model under a library folder: ``lib[(family, view_set, l)]`` -> :class:`LoadedModel`."""
+
+    def __init__(self, root: Path, models: Mapping[tuple[str, str, int], LoadedModel]):
+        self.root = Path(root)
+        self.models = dict(sorted(models.items()))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ModelLibrary":
+        root = Path(path)
+        if not root.is_dir():
+            raise ConfigError(f"model library {root}: no such folder (train it with thor2-train library_dir={root})")
+        models = {}
+        for mj in sorted(root.glob(f"*/*/L*/{MODEL_JSON}")):
+            folder = mj.parent
+            lm = load_model(folder)
+            key = (str(lm.info["family"]), str(lm.info["view_set"]), int(lm.info["layers"]))
+            models[key] = lm
+        if not models:
+            raise ConfigError(f"model library {root}: no model folders (<family>/<view_set>/L<l>/model.json)")
+        return cls(root, models)
+
+    def __getitem__(self, key: tuple[str, str, int]) -> LoadedModel:
+        try:
+            return self.models[(key[0], key[1], int(key[2]))]
+        except KeyError:
+            raise KeyError(f"{self.root}: no model {key}; available: {list(self.models)}") from None
+
+    def __iter__(self) -> Iterator[tuple[str, str, int]]:
+        return iter(self.models)
+
+    def __len__(self) -> int:
+        return len(self.models)
+
+    def check_data(self, descriptor_key: str, colornet_key: str | None) -> None:
+        """Every model must have been trained on the descriptors it is about to be used with."""
+        for lm in self.models.values():
+            check_keys(lm.info, descriptor_key, colornet_key, str(lm.path))

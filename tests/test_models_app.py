@@ -1,0 +1,193 @@
+"""thor2-train: the model library from fabricated descriptor caches (in-process and as a subprocess)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from safetensors.torch import load_file, save_file
+
+from fabricate import make_synthetic_library
+from thor2exp.errors import ConfigError
+from thor2exp.models.app import run_train
+from thor2exp.models.data import library_data
+from thor2exp.models.library import ModelLibrary, load_model
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+AZ = tuple(range(0, 360, 45))
+POL = (40, 90, 140)
+
+
+def compose_cfg(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("train_app", overrides=overrides)
+
+
+@pytest.fixture(scope="module")
+def small_net(tmp_path_factory):
+    from thor2exp.color.testing import SMALL_PARAMS, small_network
+
+    base = tmp_path_factory.getbasetemp() / "small_colornet"
+    net = small_network(base)
+    return {"params": {"grid_levels": SMALL_PARAMS.grid_levels}, "dir": base / net.key, "key": net.key}
+
+
+@pytest.fixture(scope="module")
+def lib(tmp_path_factory, small_net):
+    """Two boxes x 8 azimuths x 3 polar angles, described once (TOPS + TOPS2 with the small colour network)."""
+    root = tmp_path_factory.mktemp("trainlib")
+    make_synthetic_library(root / "views", azimuths=AZ, polars=POL, size=(100, 75))
+    cache = root / "cache"
+    shutil.copytree(small_net["dir"], cache / "colornet" / small_net["key"])
+    data = library_data("m2", "front", str(root / "views"), str(cache), colornet=small_net["params"])
+    return {"views": root / "views", "cache": cache, "data": data, "net": small_net}
+
+
+def base_overrides(lib, tmp: Path, *extra: str) -> list[str]:
+    return [f"dataset.root={lib['views']}", f"cache_dir={lib['cache']}", f"library_dir={tmp / 'library'}",
+            f"colornet.grid_levels={lib['net']['params']['grid_levels']}", "progress=false", "train.epochs=2",
+            "batch_size=16", *extra]
+
+
+def test_library_data_adapter(lib):
+    d = lib["data"]
+    n_c = d.datamodule.train_set.embeddings.shape[2]
+    assert d.kind == "tops2" and d.per_layer_dim == 1024 + n_c * 31 and d.class_names == ("red_box", "blue_slab")
+    assert d.max_layers == int(d.datamodule.entry.small("n_layers").max()) >= 1
+    assert d.colornet_key == lib["net"]["key"] and d.nonfinite == 0
+    x, y = next(iter(d.datamodule.train_dataloader()))
+    assert x.shape[1] == d.max_layers * d.per_layer_dim
+
+
+def test_train_app_library_load_skip_and_metrics(lib, tmp_path, capsys):
+    over = base_overrides(lib, tmp_path, "family=[m1,m2]", "view_set=front")
+    s = run_train(compose_cfg(over), tmp_path / "run1")
+    lmax = lib["data"].max_layers
+    assert len(s["trained"]) == 2 * lmax and all(j["skipped"] == [] for j in s["jobs"])
+    lib_dir = tmp_path / "library"
+    info = json.loads((lib_dir / "m2" / "front" / f"L{lmax}" / "model.json").read_text())
+    assert info["class_names"] == ["red_box", "blue_slab"] and info["layers"] == lmax
+    assert info["input_dim"] == lmax * lib["data"].per_layer_dim and info["descriptor_key"] == lib["data"].descriptor_key
+    assert info["colornet_key"] == lib["net"]["key"] and info["seed"] == 0 and info["epochs"] == 2
+    assert info["git"]["commit"] and set(info["metrics"]) == {"train/loss", "train/acc", "val/loss", "val/acc"}
+    assert 0.0 <= info["metrics"]["val/acc"] <= 1.0 and info["architecture"]["params"]["bn_momentum"] == 0.01
+    csvs = list((tmp_path / "run1" / "logs").rglob("metrics.csv"))
+    assert csvs and "val/acc/L1" in csvs[0].read_text().splitlines()[0]
+    library = ModelLibrary.load(lib_dir)
+    assert sorted(library) == sorted((f, "front", v) for f in ("m1", "m2") for v in range(1, lmax + 1))
+    m = library[("m1", "front", 1)]
+    state = load_file(str(m.path / "weights.safetensors"))
+    assert all(torch.equal(state[k], v) for k, v in m.model.state_dict().items())
+    x, y = next(iter(lib["data"].datamodule.val_dataloader()))
+    assert m.model.predict_proba(x[:, :1024]).shape == (len(y), 2)
+    library.check_data(lib["data"].descriptor_key, lib["net"]["key"])
+    with pytest.raises(ConfigError, match="descriptor_key 'other'"):
+        library.check_data("other", lib["net"]["key"])
+    again = run_train(compose_cfg(over), tmp_path / "run2")
+    assert again["trained"] == [] and all(j["skipped"] == list(range(1, lmax + 1)) for j in again["jobs"])
+    assert "skipped" in capsys.readouterr().out
+
+
+def test_group_through_the_app_equals_one_model_at_a_time(lib, tmp_path):
+    a = tmp_path / "a"
+    b = tmp_path / "b"
+    run_train(compose_cfg(base_overrides(lib, a, "family=m1", "view_set=top", "group=true")), a / "run")
+    run_train(compose_cfg(base_overrides(lib, b, "family=m1", "view_set=top", "group=false")), b / "run")
+    for v in range(1, lib["data"].max_layers + 1):
+        wa = load_file(str(a / "library" / "m1" / "top" / f"L{v}" / "weights.safetensors"))
+        wb = load_file(str(b / "library" / "m1" / "top" / f"L{v}" / "weights.safetensors"))
+        assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), v
+
+
+def test_model_folder_errors(lib, tmp_path):
+    over = base_overrides(lib, tmp_path, "family=m1", "view_set=side", "layers=[1]")
+    run_train(compose_cfg(over), tmp_path / "run")
+    folder = tmp_path / "library" / "m1" / "side" / "L1"
+    mj = folder / "model.json"
+    info = json.loads(mj.read_text())
+    mj.write_text(json.dumps(dict(info, descriptor_key="0123abcd")))
+    with pytest.raises(ConfigError) as e:
+        run_train(compose_cfg(over), tmp_path / "run2")
+    assert "0123abcd" in str(e.value) and lib["data"].descriptor_key in str(e.value)
+    mj.write_text(json.dumps(dict(info, colornet_key="feedbeef")))
+    with pytest.raises(ConfigError, match="feedbeef.*" + lib["net"]["key"]):
+        run_train(compose_cfg(over), tmp_path / "run3")
+    mj.write_text(json.dumps(info))
+    w = load_file(str(folder / "weights.safetensors"))
+    w["linears.0.weight"] = torch.zeros(512, 99)
+    save_file(w, str(folder / "weights.safetensors"))
+    with pytest.raises(ConfigError, match=r"linears.0.weight.*\[512, 99\]"):
+        load_model(folder)
+
+
+def test_bad_logger_trainer_and_missing_cache(lib, tmp_path):
+    over = base_overrides(lib, tmp_path, "family=m1", "view_set=front")
+    with pytest.raises(ConfigError, match="logger.name='tensorboard'.*csv"):
+        run_train(compose_cfg(over + ["logger.name=tensorboard"]), tmp_path / "r")
+    with pytest.raises(ConfigError, match="trainer.name='tpu'"):
+        run_train(compose_cfg(over + ["trainer.name=tpu"]), tmp_path / "r")
+    with pytest.raises(ConfigError, match="thor2-prepare"):
+        run_train(compose_cfg(over + [f"cache_dir={tmp_path / 'empty'}", "prepare=false"]), tmp_path / "r")
+    proc = subprocess.run([sys.executable, "-c", "from thor2exp.cli import train; train()", *over, "trainer=tpu"],
+                          capture_output=True, text=True, env=_env(tmp_path), cwd=ROOT, timeout=120)
+    assert proc.returncode != 0 and "trainer/tpu" in proc.stderr and "ddp" in proc.stderr
+
+
+def test_nan_descriptors_are_replaced_and_counted_and_corrupt_cache_fails(lib, tmp_path):
+    cache = tmp_path / "cache"
+    shutil.copytree(lib["cache"], cache)
+    entry = Path(lib["data"].cache_path)
+    unit = sorted((cache / entry.relative_to(lib["cache"]) / "units").iterdir())[0]
+    arr = np.load(unit / "images.npy", mmap_mode="r+")
+    arr[0, 0, 0, :5] = np.nan
+    arr[1, 0, 3, 3] = np.inf
+    arr.flush()
+    del arr
+    d = library_data("m1", "front", str(lib["views"]), str(cache), colornet=lib["net"]["params"], prepare=False)
+    rows = set(d.datamodule.rows.rows.tolist())
+    assert d.nonfinite == 5 * (0 in rows) + (1 in rows) and d.nonfinite > 0
+    x = d.datamodule.train_set.features(np.arange(len(d.datamodule.train_set)))
+    assert np.isfinite(x).all()
+    (unit / "images.npy").write_bytes(b"\x93NUMPY garbage")
+    with pytest.raises(ConfigError, match="cannot be used"):
+        library_data("m1", "front", str(lib["views"]), str(cache), colornet=lib["net"]["params"], prepare=False)
+
+
+def _env(tmp_path: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT / "src") + os.pathsep + str(ROOT / "tests") + os.pathsep + env.get("PYTHONPATH", "")
+    env["THOR2EXP_OUTPUTS"] = str(tmp_path / "outputs")
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+def test_killed_run_resumes_from_its_checkpoint(lib, tmp_path):
+    over = base_overrides(lib, tmp_path, "family=m1", "view_set=top", "layers=[1]", "train.epochs=40",
+                          "logger=csv")
+    cmd = [sys.executable, "-c", "from thor2exp.cli import train; train()", *over]
+    ckpt = tmp_path / "library" / "m1" / "top" / "_work" / "L1" / "last.ckpt"
+    proc = subprocess.Popen(cmd, env=_env(tmp_path), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while not ckpt.exists() and proc.poll() is None and time.time() - t0 < 120:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert ckpt.exists(), proc.stderr.read().decode()[-2000:]
+    saved_epoch = torch.load(str(ckpt), map_location="cpu", weights_only=False)["epoch"]
+    assert saved_epoch < 39
+    assert not (ckpt.parent.parent.parent / "L1" / "model.json").exists()
+    done = subprocess.run(cmd, env=_env(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    info = json.loads((tmp_path / "library" / "m1" / "top" / "L1" / "model.json").read_text())
+    assert info["resumed"] is True and info["epochs"] == 40 and not ckpt.exists()
