@@ -65,6 +65,9 @@ def test_forward_shapes_dropout_and_unknown_keys():
     m.train()
     a, b = m(x), m(x)
     assert not torch.equal(a, b)  # train: dropout masks differ per call
+    before = m.norms[0].running_mean.clone()
+    one = m(x[:1])  # a last batch of one sample: running statistics, no update
+    assert one.shape == (1, 4) and torch.equal(m.norms[0].running_mean, before)
     with pytest.raises(ConfigError, match="hiden"):
         ThorMLP(16, 4, {"hiden": [3]})
     with pytest.raises(ConfigError, match="preset"):

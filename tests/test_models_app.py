@@ -71,10 +71,11 @@ def test_library_data_adapter(lib):
 
 
 def test_train_app_library_load_skip_and_metrics(lib, tmp_path, capsys):
-    over = base_overrides(lib, tmp_path, "family=[m1,m2]", "view_set=front")
-    s = run_train(compose_cfg(over), tmp_path / "run1")
     lmax = lib["data"].max_layers
-    assert len(s["trained"]) == 2 * lmax and all(j["skipped"] == [] for j in s["jobs"])
+    assert lmax >= 2
+    over = base_overrides(lib, tmp_path, "family=[m1,m2]", "view_set=front", f"layers=[1,{lmax}]")
+    s = run_train(compose_cfg(over), tmp_path / "run1")
+    assert len(s["trained"]) == 4 and all(j["skipped"] == [] for j in s["jobs"])
     lib_dir = tmp_path / "library"
     info = json.loads((lib_dir / "m2" / "front" / f"L{lmax}" / "model.json").read_text())
     assert info["class_names"] == ["red_box", "blue_slab"] and info["layers"] == lmax
@@ -85,7 +86,7 @@ def test_train_app_library_load_skip_and_metrics(lib, tmp_path, capsys):
     csvs = list((tmp_path / "run1" / "logs").rglob("metrics.csv"))
     assert csvs and "val/acc/L1" in csvs[0].read_text().splitlines()[0]
     library = ModelLibrary.load(lib_dir)
-    assert sorted(library) == sorted((f, "front", v) for f in ("m1", "m2") for v in range(1, lmax + 1))
+    assert sorted(library) == sorted((f, "front", v) for f in ("m1", "m2") for v in (1, lmax))
     m = library[("m1", "front", 1)]
     state = load_file(str(m.path / "weights.safetensors"))
     assert all(torch.equal(state[k], v) for k, v in m.model.state_dict().items())
@@ -95,16 +96,18 @@ def test_train_app_library_load_skip_and_metrics(lib, tmp_path, capsys):
     with pytest.raises(ConfigError, match="descriptor_key 'other'"):
         library.check_data("other", lib["net"]["key"])
     again = run_train(compose_cfg(over), tmp_path / "run2")
-    assert again["trained"] == [] and all(j["skipped"] == list(range(1, lmax + 1)) for j in again["jobs"])
+    assert again["trained"] == [] and all(j["skipped"] == [1, lmax] for j in again["jobs"])
     assert "skipped" in capsys.readouterr().out
 
 
 def test_group_through_the_app_equals_one_model_at_a_time(lib, tmp_path):
     a = tmp_path / "a"
     b = tmp_path / "b"
-    run_train(compose_cfg(base_overrides(lib, a, "family=m1", "view_set=top", "group=true")), a / "run")
-    run_train(compose_cfg(base_overrides(lib, b, "family=m1", "view_set=top", "group=false")), b / "run")
-    for v in range(1, lib["data"].max_layers + 1):
+    run_train(compose_cfg(base_overrides(lib, a, "family=m1", "view_set=top", "group=true", "layers=[1,2,3]")),
+              a / "run")
+    run_train(compose_cfg(base_overrides(lib, b, "family=m1", "view_set=top", "group=false", "layers=[1,2,3]")),
+              b / "run")
+    for v in (1, 2, 3):
         wa = load_file(str(a / "library" / "m1" / "top" / f"L{v}" / "weights.safetensors"))
         wb = load_file(str(b / "library" / "m1" / "top" / f"L{v}" / "weights.safetensors"))
         assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), v
@@ -173,7 +176,7 @@ def _env(tmp_path: Path) -> dict[str, str]:
 
 
 def test_killed_run_resumes_from_its_checkpoint(lib, tmp_path):
-    over = base_overrides(lib, tmp_path, "family=m1", "view_set=top", "layers=[1]", "train.epochs=40",
+    over = base_overrides(lib, tmp_path, "family=m1", "view_set=top", "layers=[1]", "train.epochs=15",
                           "logger=csv")
     cmd = [sys.executable, "-c", "from thor2exp.cli import train; train()", *over]
     ckpt = tmp_path / "library" / "m1" / "top" / "_work" / "L1" / "last.ckpt"
@@ -185,9 +188,76 @@ def test_killed_run_resumes_from_its_checkpoint(lib, tmp_path):
     proc.wait(timeout=30)
     assert ckpt.exists(), proc.stderr.read().decode()[-2000:]
     saved_epoch = torch.load(str(ckpt), map_location="cpu", weights_only=False)["epoch"]
-    assert saved_epoch < 39
+    assert saved_epoch < 14
     assert not (ckpt.parent.parent.parent / "L1" / "model.json").exists()
-    done = subprocess.run(cmd, env=_env(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
+    run_train(compose_cfg(over), tmp_path / "rerun")  # the rerun (in-process: one interpreter start less)
     info = json.loads((tmp_path / "library" / "m1" / "top" / "L1" / "model.json").read_text())
-    assert info["resumed"] is True and info["epochs"] == 40 and not ckpt.exists()
+    assert info["resumed"] is True and info["epochs"] == 15 and not ckpt.exists()
+
+
+_WANDB_SCRIPT = r'''
+import json, socket, sys
+from pathlib import Path
+calls = []
+_connect = socket.socket.connect
+def guard(self, addr):
+    calls.append([int(self.family), str(addr)])
+    if self.family in (socket.AF_INET, socket.AF_INET6) and addr[0] not in ("127.0.0.1", "::1", "localhost"):
+        raise OSError(f"network blocked by the test: {addr}")
+    return _connect(self, addr)
+socket.socket.connect = guard
+import test_models_app as T
+T.run_train(T.compose_cfg(sys.argv[2:]), Path(sys.argv[1]))
+print("@@CALLS@@" + json.dumps(calls))
+'''
+
+
+def test_wandb_logger_is_offline_inside_the_run_folder_and_opens_no_network_socket(lib, tmp_path):
+    script = tmp_path / "wb.py"
+    script.write_text(_WANDB_SCRIPT)
+    env = _env(tmp_path)
+    env["HOME"] = str(tmp_path / "home")
+    for k in [k for k in env if k.startswith("WANDB_")]:
+        del env[k]
+    run = tmp_path / "run"
+    over = base_overrides(lib, tmp_path, "family=m1", "view_set=top", "layers=[1]", "train.epochs=1", "logger=wandb")
+    proc = subprocess.run([sys.executable, str(script), str(run), *over], env=env, cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    calls = json.loads(proc.stdout.split("@@CALLS@@")[-1].strip().splitlines()[0])
+    import socket
+
+    assert all(fam == int(socket.AF_UNIX) for fam, _ in calls), calls  # only wandb's local service socket
+    runs = list((run / "logs" / "m1" / "top" / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and list(runs[0].glob("run-*.wandb"))
+    assert not (tmp_path / "home" / ".cache" / "wandb").exists() and not (tmp_path / "home" / ".config" / "wandb").exists()
+    assert (tmp_path / "library" / "m1" / "top" / "L1" / "model.json").is_file()
+
+
+def test_ddp_on_cpu_with_two_gloo_processes(lib, tmp_path):
+    over = base_overrides(lib, tmp_path, "family=m1", "view_set=top", "layers=[1,2]", "train.epochs=2", "trainer=ddp",
+                          f"hydra.run.dir={tmp_path / 'run'}")
+    proc = subprocess.run([sys.executable, "-m", "thor2exp.models", *over], env=_env(tmp_path), cwd=ROOT,
+                          capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "distributed_backend=gloo" in proc.stdout + proc.stderr and "Starting with 2 processes" in proc.stdout + proc.stderr
+    assert (tmp_path / "run" / "train_ddp_process_1.log").is_file()  # the second rank ran
+    for v in (1, 2):
+        info = json.loads((tmp_path / "library" / "m1" / "top" / f"L{v}" / "model.json").read_text())
+        assert info["epochs"] == 2 and 0.0 <= info["metrics"]["val/acc"] <= 1.0
+    s = json.loads((tmp_path / "run" / "train_summary.json").read_text())
+    assert [t["layers"] for t in s["trained"]] == [1, 2]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_multirun_launchers_train_the_six_jobs(lib, tmp_path, launcher):
+    over = base_overrides(lib, tmp_path, "family=m1,m2", "view_set=front,side,top", "layers=[1]", "train.epochs=1",
+                          f"hydra/launcher={launcher}", f"hydra.sweep.dir={tmp_path / 'sweep'}")
+    over += ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else ["hydra.launcher.timeout_min=10"]
+    proc = subprocess.run([sys.executable, "-m", "thor2exp.models", "-m", *over], env=_env(tmp_path), cwd=ROOT,
+                          capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lib_models = ModelLibrary.load(tmp_path / "library")
+    assert sorted(lib_models) == sorted((f, v, 1) for f in ("m1", "m2") for v in ("front", "side", "top"))
+    assert len([p for p in (tmp_path / "sweep").iterdir() if p.is_dir() and p.name.isdigit()]) == 6

@@ -90,6 +90,12 @@ def build_logger(logger: Mapping[str, Any] | None, save_dir: Path, run_name: str
         raise ConfigError(f"logger.mode={mode!r}: choose offline (default), online or disabled")
     wdir = Path(save_dir) / "wandb"
     wdir.mkdir(parents=True, exist_ok=True)
+    # wandb's own cache / config / data folders (core logs, artifacts) go to the run folder too, unless the user
+    # chose them
+    for var, sub in (("WANDB_CACHE_DIR", "cache"), ("WANDB_CONFIG_DIR", "config"), ("WANDB_DATA_DIR", "data"),
+                     ("WANDB_ARTIFACT_DIR", "artifacts")):
+        if not os.environ.get(var):
+            os.environ[var] = str(wdir / sub)
     return WandbLogger(save_dir=str(save_dir), dir=str(save_dir), project=c.get("project") or "thor2exp",
                        name=run_name, mode=mode, entity=c.get("entity"), group=c.get("group"),
                        tags=list(c.get("tags") or []) or None)
@@ -190,6 +196,11 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
             save_model(model_dir(lib_dir, family, view_set, v), module.final_state(v), info)
             out.append({"family": family, "view_set": view_set, "layers": v, "metrics": final})
         ckpt.unlink(missing_ok=True)
+        for d in (work, work.parent):
+            try:
+                d.rmdir()  # only when empty (logs of other runs stay)
+            except OSError:
+                pass
     trainer.strategy.barrier("thor2exp-export")
     if bar is not None:
         bar.update(len(layers))
@@ -236,7 +247,7 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
             data = library_data(family, view_set, dataset["root"], c["cache_dir"], descriptor=c.get("descriptor"),
                                 colornet=colornet, split=c.get("split"), batch_size=int(c.get("batch_size", 32)),
                                 seed=seed, num_workers=int(c.get("num_workers", 0)),
-                                prepare=bool(c.get("prepare", True)), prepare_workers=int(c.get("prepare_workers", 1)),
+                                prepare=bool(c.get("prepare", True)) and rank == 0, prepare_workers=int(c.get("prepare_workers", 1)),
                                 progress=bool(c.get("progress", True)) and rank == 0)
             want = list(range(1, data.max_layers + 1)) if c.get("layers") is None else [int(v) for v in c["layers"]]
             if any(v < 1 for v in want):

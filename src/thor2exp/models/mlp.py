@@ -165,12 +165,20 @@ class ThorMLP(nn.Module):
             keep = torch.empty(h.shape, dtype=h.dtype).bernoulli_(1.0 - p, generator=self.generator).to(h.device)
         return h * keep * (1.0 / (1.0 - p))
 
+    @staticmethod
+    def _norm(bn: nn.BatchNorm1d, h: torch.Tensor) -> torch.Tensor:
+        if bn.training and h.shape[0] == 1:
+            # PyTorch cannot take batch statistics of one sample (a last partial batch of 1, or a DDP shard's):
+            # normalise it with the running statistics and leave them unchanged (docs/DEVIATIONS.md).
+            return F.batch_norm(h, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
+        return bn(h)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = x
         for lin, bn in zip(self.linears, self.norms):
-            h = self._dropout(F.relu(bn(lin(h))))
+            h = self._dropout(F.relu(self._norm(bn, lin(h))))
         z = self.out(h)
-        return self.out_norm(z) if self.out_norm is not None else z
+        return self._norm(self.out_norm, z) if self.out_norm is not None else z
 
     def predict_proba(self, x: torch.Tensor) -> torch.Tensor:
         """Softmax probabilities (the Keras model's output)."""

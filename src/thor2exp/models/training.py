@@ -128,7 +128,7 @@ class LibraryModule(L.LightningModule):
         for opt in self.trainer.optimizers:
             for g in opt.param_groups:
                 g["lr"] = lr
-        self.log("lr", lr, on_step=False, on_epoch=True, rank_zero_only=True)
+        self.log("lr", lr, on_step=False, on_epoch=True, sync_dist=True)
 
     def _accumulate(self, split: str, losses: Sequence[torch.Tensor], n: int) -> None:
         stacked = torch.stack([v.detach() for v in losses]) * n
@@ -164,7 +164,7 @@ class LibraryModule(L.LightningModule):
         for v, acc in zip(self.layers, accs):
             a = acc.compute()
             out.append(float(a))
-            self.log(f"{split}/acc/L{v}", a, on_step=False, on_epoch=True)
+            self.log(f"{split}/acc/L{v}", a, on_step=False, on_epoch=True, sync_dist=True)
             acc.reset()
         return out
 
