@@ -79,7 +79,7 @@ def library_data(family: str, view_set: str, root: str, cache_dir: str, *, descr
     if family not in FAMILIES:
         raise ConfigError(f"family={family!r}: choose one of {list(FAMILIES)} (m1 = TOPS, m2 = TOPS2)")
     kind = FAMILIES[family]
-    common = dict(view_set=view_set, descriptor=kind, describe=descriptor, colornet=colornet, split=split,
+    common = dict(view_set=view_set, features=kind, descriptor=descriptor, colornet=colornet, split=split,
                   batch_size=batch_size, shuffle_seed=int(seed), num_workers=num_workers,
                   prepare_workers=prepare_workers, progress=progress)
     probe = SyntheticLibraryDataModule(str(root), str(cache_dir), layers=1, **common)
