@@ -1,0 +1,148 @@
+"""Metrics of one evaluation: accuracies per condition (micro-average over objects, spec §6.7), per class, the
+confusion matrix (torchmetrics), seeded 95 % bootstrap intervals, the exact McNemar test and the expected
+calibration error with its reliability bins.
+
+Bootstrap over objects: resampling n objects with replacement and counting the correct ones draws
+Binomial(n, k/n) exactly (each draw is correct with probability k/n, independently), so the B resampled
+accuracies are drawn as ``rng.binomial(n, k/n, B) / n``: the same distribution as index resampling, in O(B).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["accuracy", "bootstrap_interval", "mcnemar_exact", "calibration", "condition_groups",
+           "accuracy_table", "per_class", "confusion", "DEFAULT_CONDITIONS"]
+
+#: Condition groups reported when every key is present in the records' tags (UW-IS: environment × occlusion,
+#: each alone, light, category; OCID: camera). "All" is always reported.
+DEFAULT_CONDITIONS: tuple[tuple[str, ...], ...] = (("environment", "occlusion"), ("environment",), ("occlusion",),
+                                                     ("light",), ("category",), ("camera",))
+
+
+def _tm():
+    import torch
+    from torchmetrics.functional.classification import multiclass_accuracy, multiclass_confusion_matrix
+
+    return torch, multiclass_accuracy, multiclass_confusion_matrix
+
+
+def accuracy(pred: np.ndarray, target: np.ndarray, n_classes: int) -> float:
+    """Micro-averaged accuracy (torchmetrics ``multiclass_accuracy(average="micro")``); NaN for no objects."""
+    if len(target) == 0:
+        return float("nan")
+    torch, mca, _ = _tm()
+    return float(mca(torch.from_numpy(np.asarray(pred, np.int64)), torch.from_numpy(np.asarray(target, np.int64)),
+                     num_classes=n_classes, average="micro"))
+
+
+def bootstrap_interval(correct: int, n: int, seed: Sequence[int] | int, resamples: int = 1000,
+                       level: float = 0.95) -> list[float] | None:
+    """Percentile bootstrap interval of an accuracy k/n over objects (module docstring); None for n = 0."""
+    if n == 0:
+        return None
+    rng = np.random.default_rng(seed)
+    acc = rng.binomial(int(n), correct / n, size=int(resamples)) / n
+    a = (1.0 - level) / 2.0
+    lo, hi = np.quantile(acc, [a, 1.0 - a])
+    return [float(lo), float(hi)]
+
+
+def mcnemar_exact(correct_a: np.ndarray, correct_b: np.ndarray) -> dict[str, Any]:
+    """Exact (binomial) McNemar test on paired correctness: b = a right & b wrong, c = a wrong & b right;
+    two-sided p = min(1, 2 · P[X ≤ min(b, c)]) with X ~ Binomial(b + c, 1/2); p = 1 when b + c = 0."""
+    from scipy.stats import binom
+
+    ca, cb = np.asarray(correct_a, bool), np.asarray(correct_b, bool)
+    b, c = int(np.count_nonzero(ca & ~cb)), int(np.count_nonzero(~ca & cb))
+    p = 1.0 if b + c == 0 else float(min(1.0, 2.0 * binom.cdf(min(b, c), b + c, 0.5)))
+    return {"n": int(len(ca)), "a_only_correct": b, "b_only_correct": c, "p_value": p}
+
+
+def calibration(prob: np.ndarray, correct: np.ndarray, n_bins: int = 15) -> dict[str, Any]:
+    """Top-label expected calibration error with ``n_bins`` equal-width bins (0, 1]: Σ_b n_b/n · |acc_b − conf_b|;
+    per bin its count, mean confidence and accuracy (the reliability diagram)."""
+    p = np.asarray(prob, np.float64)
+    ok = np.asarray(correct, bool)
+    n = len(p)
+    if n == 0:
+        return {"ece": None, "n_bins": n_bins, "bins": []}
+    b = np.clip(np.ceil(p * n_bins).astype(np.int64) - 1, 0, n_bins - 1)
+    cnt = np.bincount(b, minlength=n_bins)
+    conf = np.bincount(b, p, minlength=n_bins)
+    acc = np.bincount(b, ok.astype(np.float64), minlength=n_bins)
+    nz = cnt > 0
+    mconf = np.where(nz, conf / np.where(nz, cnt, 1), np.nan)
+    macc = np.where(nz, acc / np.where(nz, cnt, 1), np.nan)
+    ece = float(np.sum(np.abs(macc[nz] - mconf[nz]) * cnt[nz]) / n)
+    bins = [{"lo": i / n_bins, "hi": (i + 1) / n_bins, "count": int(cnt[i]),
+             "confidence": None if not nz[i] else float(mconf[i]), "accuracy": None if not nz[i] else float(macc[i])}
+            for i in range(n_bins)]
+    return {"ece": ece, "n_bins": n_bins, "bins": bins}
+
+
+def condition_groups(tags: Sequence[Mapping[str, Any]], conditions: Sequence[Sequence[str]] = DEFAULT_CONDITIONS
+                     ) -> dict[str, dict[str, np.ndarray]]:
+    """Group name (``"environment,occlusion"``) -> value (``"lounge,high"``) -> row indices, for the groups
+    whose keys every record's tags hold; ``{"All": {"All": all rows}}`` first."""
+    n = len(tags)
+    out: dict[str, dict[str, np.ndarray]] = {"All": {"All": np.arange(n)}}
+    for keys in conditions:
+        keys = tuple(keys)
+        if n == 0 or not all(all(k in t for k in keys) for t in tags):
+            continue
+        vals = [",".join(str(t[k]) for k in keys) for t in tags]
+        uniq = sorted(set(vals))
+        inv = {v: i for i, v in enumerate(uniq)}
+        codes = np.fromiter((inv[v] for v in vals), dtype=np.int64, count=n)
+        order = np.argsort(codes, kind="stable")
+        bounds = np.searchsorted(codes[order], np.arange(len(uniq) + 1))
+        out[",".join(keys)] = {u: order[bounds[i]:bounds[i + 1]] for i, u in enumerate(uniq)}
+    return out
+
+
+def accuracy_table(pred: np.ndarray, target: np.ndarray, n_classes: int,
+                   groups: Mapping[str, Mapping[str, np.ndarray]], seed: int, method_index: int,
+                   resamples: int = 1000) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per group and value: accuracy (torchmetrics), n, correct and the seeded bootstrap interval."""
+    correct = np.asarray(pred) == np.asarray(target)
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for gi, (g, vals) in enumerate(groups.items()):
+        out[g] = {}
+        for vi, (v, rows) in enumerate(vals.items()):
+            k, n = int(np.count_nonzero(correct[rows])), int(len(rows))
+            out[g][v] = {"accuracy": accuracy(pred[rows], target[rows], n_classes), "n": n, "correct": k,
+                         "ci95": bootstrap_interval(k, n, [int(seed), method_index, gi, vi], resamples)}
+    return out
+
+
+def per_class(pred: np.ndarray, target: np.ndarray, class_names: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Per true class: accuracy (recall; torchmetrics ``average=None``), n and correct (classes with n = 0 get
+    accuracy None)."""
+    torch, mca, _ = _tm()
+    c = len(class_names)
+    n = np.bincount(np.asarray(target, np.int64), minlength=c)
+    k = np.bincount(np.asarray(target, np.int64)[np.asarray(pred) == np.asarray(target)], minlength=c)
+    if len(target):
+        acc = mca(torch.from_numpy(np.asarray(pred, np.int64)), torch.from_numpy(np.asarray(target, np.int64)),
+                  num_classes=c, average=None).numpy()
+    else:
+        acc = np.zeros(c)
+    return {name: {"accuracy": None if n[i] == 0 else float(acc[i]), "n": int(n[i]), "correct": int(k[i])}
+            for i, name in enumerate(class_names)}
+
+
+def confusion(pred: np.ndarray, target: np.ndarray, n_classes: int) -> np.ndarray:
+    """(C, C) int64 confusion matrix, rows = true class, columns = predicted (torchmetrics)."""
+    if len(target) == 0:
+        return np.zeros((n_classes, n_classes), dtype=np.int64)
+    torch, _, mcm = _tm()
+    return mcm(torch.from_numpy(np.asarray(pred, np.int64)), torch.from_numpy(np.asarray(target, np.int64)),
+               num_classes=n_classes).numpy().astype(np.int64)
+
+
+def finite_or_none(x: float) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x

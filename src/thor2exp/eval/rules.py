@@ -1,0 +1,159 @@
+"""Rule codes as data (spec §6.6): which return codes make a predicted class "possible".
+
+* A table (``conf/rules/<name>.yaml``, ``variants: {variant: {class: [codes]}}``): UW-IS holds THOR's table as
+  published (``compat``, scissors [14] included) and a ``corrected`` variant (scissors [4]).
+* For any other class list the codes are **derived from the objects' dimensions** with the paper's 20 %
+  threshold (:func:`derive_codes`): an object with AABB extents d1 ≥ d2 ≥ d3 has the three face areas
+  d1·d2, d1·d3, d2·d3. THOR's ``cmp3`` of these areas (tolerance 0.2) gives a code whose *shape class* is
+  permutation invariant: 0 (all similar) -> [0]; 11 / 21 / 31 (two similar, the third smaller: a can or a
+  screwdriver) -> [11, 21, 31]; 12 / 22 / 32 (two similar, the third greater: a plate, a box) -> [12, 22, 32];
+  4 (all different) -> [4]. A face seen from any side gives one of the codes of that class, so the class's code
+  set is the three permutations. THOR's own table is not fully reproduced by this (mug and pitcher_base list
+  two shape classes, tennis_ball lists [12, 22, 32] rather than [0]): the published table was made by hand.
+* ``mode=none``: no rule matrix (confidence only, the ``no_rule_codes`` ablation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import yaml
+
+from ..errors import ConfigError
+from ..geometry.facts import cmp3
+from .decision import RETURN_CODES
+
+__all__ = ["RuleCodes", "SHAPE_CLASSES", "load_table", "derive_codes", "rule_matrix", "mesh_dimensions",
+           "procedural_dimensions", "resolve_rules", "RULE_MODES"]
+
+SHAPE_CLASSES = {0: (0,), 11: (11, 21, 31), 21: (11, 21, 31), 31: (11, 21, 31), 12: (12, 22, 32),
+                 22: (12, 22, 32), 32: (12, 22, 32), 4: (4,)}
+RULE_MODES = ("auto", "table", "derive", "none")
+CONF_RULES = Path(__file__).resolve().parents[3] / "conf" / "rules"
+
+
+@dataclass(frozen=True)
+class RuleCodes:
+    """Class name -> the return codes that make that class "possible"; ``source`` says where they came from."""
+
+    codes: Mapping[str, tuple[int, ...]]
+    source: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"source": self.source, "codes": {k: list(v) for k, v in sorted(self.codes.items())}}
+
+
+def load_table(path: str | Path, variant: str = "compat") -> RuleCodes:
+    """Read a rule table (YAML, ``variants: {name: {class: [codes]}}``); a bad file or variant names itself."""
+    p = Path(path)
+    if not p.is_absolute() and not p.exists() and (CONF_RULES / p.name).exists():
+        p = CONF_RULES / p.name
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"rules.table={path}: no such file (the UW-IS table is conf/rules/uwis.yaml)") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"rules.table={p}: not valid YAML ({e})") from e
+    variants = (doc or {}).get("variants") if isinstance(doc, dict) else None
+    if not isinstance(variants, dict) or variant not in variants:
+        have = sorted(variants) if isinstance(variants, dict) else []
+        raise ConfigError(f"rules.variant={variant!r}: {p} has variants {have}")
+    codes: dict[str, tuple[int, ...]] = {}
+    for cls, vals in (variants[variant] or {}).items():
+        if not isinstance(vals, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
+            raise ConfigError(f"{p}: variants.{variant}.{cls} must be a list of integer codes, got {vals!r}")
+        codes[str(cls)] = tuple(int(v) for v in vals)
+    return RuleCodes(codes, f"table:{p.name}#{variant}")
+
+
+def shape_codes(extent: Sequence[float], tolerance: float = 0.20) -> tuple[int, ...]:
+    """The rule codes of one object from its AABB extents (any order, any unit): see the module docstring."""
+    d = sorted((float(v) for v in extent), reverse=True)
+    if len(d) != 3 or not all(np.isfinite(d)) or d[2] <= 0:
+        raise ConfigError(f"object dimensions {list(extent)}: need three finite extents > 0")
+    return SHAPE_CLASSES[cmp3(d[0] * d[1], d[0] * d[2], d[1] * d[2], tolerance)]
+
+
+def derive_codes(dimensions: Mapping[str, Sequence[float]], tolerance: float = 0.20) -> RuleCodes:
+    """Rule codes of every class from its dimensions (class -> (3,) extents) with the 20 % threshold."""
+    return RuleCodes({str(k): shape_codes(v, tolerance) for k, v in dimensions.items()},
+                     f"derived:tolerance={tolerance}")
+
+
+def mesh_dimensions(objects: Sequence[Any]) -> dict[str, tuple[float, float, float]]:
+    """AABB extents (metres, object frame) of ObjectSpecs' meshes: class name -> (x, y, z)."""
+    out = {}
+    for o in objects:
+        v = np.asarray(o.load().vertices if hasattr(o, "load") else o.mesh.vertices, dtype=np.float64)
+        ext = v.max(axis=0) - v.min(axis=0)
+        out[str(o.name)] = tuple(float(x) for x in ext)
+    return out
+
+
+def procedural_dimensions(seed: int = 0) -> dict[str, tuple[float, float, float]]:
+    """The AABB extents of :func:`thor2exp.render.procedural.procedural_objects` (seed-dependent sizes)."""
+    from ..render.procedural import procedural_objects
+
+    return mesh_dimensions(procedural_objects(seed))
+
+
+def rule_matrix(class_names: Sequence[str], rules: RuleCodes) -> np.ndarray:
+    """(n_classes, len(RETURN_CODES)) bool: class i is possible for code column j.
+
+    Every class must have an entry (a class without one raises, naming it and the rule source); a code outside
+    :data:`RETURN_CODES` (THOR's scissors [14]) is kept as data but can never match.
+    """
+    missing = [c for c in class_names if c not in rules.codes]
+    if missing:
+        raise ConfigError(f"rule codes ({rules.source}) have no entry for class(es) {missing}; add them to the "
+                          f"table or use rules.mode=derive with their dimensions")
+    col = {c: j for j, c in enumerate(RETURN_CODES)}
+    m = np.zeros((len(class_names), len(RETURN_CODES)), dtype=bool)
+    for i, c in enumerate(class_names):
+        for code in rules.codes[c]:
+            if code in col:
+                m[i, col[code]] = True
+    return m
+
+
+def _read_dimensions(path: str | Path) -> dict[str, tuple[float, float, float]]:
+    p = Path(path)
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"rules.dimensions={path}: no such file (YAML: class -> [x, y, z])") from None
+    if not isinstance(doc, dict):
+        raise ConfigError(f"rules.dimensions={p}: expected a mapping class -> [x, y, z]")
+    return {str(k): tuple(float(x) for x in v) for k, v in doc.items()}
+
+
+def resolve_rules(cfg: Mapping[str, Any] | None, class_names: Sequence[str]) -> tuple[np.ndarray | None, RuleCodes | None]:
+    """The rule matrix for ``class_names`` from the ``rules`` config.
+
+    Keys: ``mode`` (auto | table | derive | none), ``table`` (a YAML path or a name under conf/rules/),
+    ``variant`` (compat | corrected), ``dimensions`` (``procedural`` or a YAML class -> [x, y, z]),
+    ``procedural_seed``, ``tolerance`` (0.2). ``auto``: the table when it covers every class, else the derived
+    codes. Returns (matrix or None, the RuleCodes used or None).
+    """
+    c = {"mode": "auto", "table": "uwis.yaml", "variant": "compat", "dimensions": "procedural",
+         "procedural_seed": 0, "tolerance": 0.2, **dict(cfg or {})}
+    unknown = sorted(set(c) - {"mode", "table", "variant", "dimensions", "procedural_seed", "tolerance"})
+    if unknown:
+        raise ConfigError(f"rules.{unknown[0]}: unknown key; rules keys are mode, table, variant, dimensions, "
+                          f"procedural_seed, tolerance")
+    mode = c["mode"]
+    if mode not in RULE_MODES:
+        raise ConfigError(f"rules.mode={mode!r}: choose one of {list(RULE_MODES)}")
+    if mode == "none":
+        return None, None
+    if mode in ("auto", "table"):
+        table = load_table(c["table"], str(c["variant"]))
+        if mode == "table" or all(n in table.codes for n in class_names):
+            return rule_matrix(class_names, table), table
+    dims_src = c["dimensions"]
+    dims = procedural_dimensions(int(c["procedural_seed"])) if dims_src == "procedural" else _read_dimensions(dims_src)
+    rules = derive_codes({k: v for k, v in dims.items() if k in set(class_names)}, float(c["tolerance"]))
+    return rule_matrix(class_names, rules), rules
