@@ -1,0 +1,264 @@
+"""The files of one evaluation run folder: ``predictions.csv``, ``metrics.json``, the figures, the printed table.
+
+Everything is written deterministically (fixed column order, fixed float formatting, sorted keys, PNGs without
+time stamps), so the same inputs give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ..runinfo import atomic_write_bytes, atomic_write_text
+from .decision import FAMILIES, PATHS, VIEW_SETS
+from .evaluate import EvalResult
+
+__all__ = ["CONDITION_COLUMNS", "prediction_rows", "write_predictions", "write_metrics", "format_table",
+           "plot_confusion", "plot_reliability", "plot_scenes", "write_outputs"]
+
+CONDITION_COLUMNS = ("environment", "light", "occlusion", "category", "camera")
+
+
+def _f(x: float) -> str:
+    return "" if x is None or not math.isfinite(float(x)) else f"{float(x):.6f}"
+
+
+def prediction_rows(res: EvalResult) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of predictions.csv: one row per evaluated object, then one per object excluded at this
+    stage (status = the reason)."""
+    fams = [f for f in FAMILIES if f in res.families]
+    meths = list(res.methods)
+    head = ["frame_id", "video", "instance_id", "true_class", "status", *CONDITION_COLUMNS]
+    for f in fams:
+        head += [f"{f}_sets", f"{f}_layers", f"{f}_a_label", f"{f}_a_prob", f"{f}_b_label", f"{f}_b_prob",
+                 f"{f}_path", f"{f}_label", f"{f}_prob"]
+    for m in meths:
+        head += [f"{m}_label", f"{m}_prob", f"{m}_decided_by"]
+    cn = res.class_names
+    lab = lambda i: "" if int(i) < 0 else cn[int(i)]
+    by = {0: "m1", 1: "m2", -1: "m1+m2"}
+    out: list[list[str]] = []
+    sets_str = ["+".join(VIEW_SETS[int(s)] for s in row if s >= 0) for row in res.plan.sets]
+    fam_cols = {f: (res.families[f].set_label, res.families[f].set_prob, res.families[f].path,
+                    res.families[f].label, res.families[f].prob) for f in fams}
+    for j, r in enumerate(res.rows):
+        o = res.objects[int(r)]
+        t = o.tags
+        row = [o.frame_id, str(t.get("video", "")), str(o.instance_id), o.class_name, "evaluated",
+               *(str(t.get(k, "")) for k in CONDITION_COLUMNS)]
+        for f in fams:
+            sl, sp, path, fl, fp = fam_cols[f]
+            row += [sets_str[j], str(int(res.plan.layers[j])), lab(sl[j, 0]), _f(sp[j, 0]), lab(sl[j, 1]),
+                    _f(sp[j, 1]), PATHS[int(path[j])], lab(fl[j]), _f(fp[j])]
+        for m in meths:
+            md = res.methods[m]
+            row += [lab(md.label[j]), _f(md.prob[j]), by[int(md.decided_by[j])]]
+        out.append(row)
+    for reason, i, cname in sorted(res.excluded, key=lambda e: e[1]):
+        o = res.objects[i]
+        t = o.tags
+        out.append([o.frame_id, str(t.get("video", "")), str(o.instance_id), o.class_name, reason,
+                    *(str(t.get(k, "")) for k in CONDITION_COLUMNS)] + [""] * (len(head) - 5 - len(CONDITION_COLUMNS)))
+    return head, out
+
+
+def write_predictions(res: EvalResult, path: Path) -> Path:
+    head, rows = prediction_rows(res)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(head)
+    w.writerows(rows)
+    atomic_write_text(Path(path), buf.getvalue())
+    return Path(path)
+
+
+def _clean(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return None if not math.isfinite(obj) else obj
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return _clean(obj.item())
+    return obj
+
+
+def write_metrics(doc: Mapping[str, Any], path: Path) -> Path:
+    atomic_write_text(Path(path), json.dumps(_clean(dict(doc)), indent=2, sort_keys=True, allow_nan=False) + "\n")
+    return Path(path)
+
+
+def format_table(doc: Mapping[str, Any]) -> str:
+    """The per-condition accuracy table (rows = methods; columns = All and each condition value), in %."""
+    meths = list(doc["methods"])
+    if not meths:
+        return "(no methods)"
+    acc0 = doc["methods"][meths[0]]["accuracy"]
+    cols = [("All", "All")]
+    for g in acc0:
+        if g != "All" and g in ("environment,occlusion", "camera"):
+            cols += [(g, v) for v in acc0[g]]
+    for g in ("occlusion", "environment"):
+        if g in acc0 and not any(c[0] == "environment,occlusion" for c in cols):
+            cols += [(g, v) for v in acc0[g]]
+    names = [v if g == "All" else v.replace(",", "/") for g, v in cols]
+    w = max(10, *(len(n) for n in names))
+    lines = ["accuracy (%), micro-average over objects; [95 % bootstrap interval]",
+             f"{'method':<10} " + " ".join(f"{n:>{w}}" for n in names)]
+    for m in meths:
+        cells = []
+        for g, v in cols:
+            e = doc["methods"][m]["accuracy"][g][v]
+            a = e["accuracy"]
+            txt = "n/a" if a is None or (isinstance(a, float) and math.isnan(a)) else f"{100 * a:.2f}"
+            cells.append(f"{txt:>{w}}")
+        lines.append(f"{m:<10} " + " ".join(cells))
+        ci = []
+        for g, v in cols:
+            e = doc["methods"][m]["accuracy"][g][v]
+            iv = "" if e["ci95"] is None else f"[{100 * e['ci95'][0]:.1f},{100 * e['ci95'][1]:.1f}]"
+            ci.append(f"{iv:>{w}}")
+        lines.append(f"{'':<10} " + " ".join(ci))
+    n = doc["methods"][meths[0]]["accuracy"]["All"]["All"]["n"]
+    lines.append(f"evaluated {n} objects; excluded {doc['counts']['excluded']} "
+                 f"{doc['counts']['excluded_by_reason'] or ''}")
+    for k, v in doc.get("mcnemar", {}).items():
+        lines.append(f"McNemar {k}: p = {v['p_value']:.4g} ({v['a_only_correct']} vs {v['b_only_correct']} discordant)")
+    for f, c in doc.get("calibration", {}).items():
+        if c["ece"] is not None:
+            lines.append(f"ECE {f}: {c['ece']:.4f}")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# figures (matplotlib Agg; PNG metadata without version / time, so same inputs -> same bytes)
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
+    plt.close(fig)
+    atomic_write_bytes(Path(path), buf.getvalue())
+    return Path(path)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_confusion(cm: Sequence[Sequence[int]], class_names: Sequence[str], title: str, path: Path) -> Path:
+    plt = _plt()
+    m = np.asarray(cm, dtype=np.float64)
+    c = len(class_names)
+    rows = m.sum(axis=1, keepdims=True)
+    norm = np.divide(m, rows, out=np.zeros_like(m), where=rows > 0)
+    size = max(4.0, 0.45 * c + 2)
+    fig, ax = plt.subplots(figsize=(size, size))
+    ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
+    ax.set_xticks(range(c), class_names, rotation=90, fontsize=7)
+    ax.set_yticks(range(c), class_names, fontsize=7)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    ax.set_title(title, fontsize=9)
+    for i in range(c):
+        for j in range(c):
+            if m[i, j]:
+                ax.text(j, i, str(int(m[i, j])), ha="center", va="center", fontsize=6,
+                        color="white" if norm[i, j] > 0.5 else "black")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_reliability(calib: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    ax.plot([0, 1], [0, 1], color="grey", lw=1, ls="--")
+    for f, c in calib.items():
+        b = [x for x in c["bins"] if x["count"]]
+        if b:
+            ax.plot([x["confidence"] for x in b], [x["accuracy"] for x in b], marker="o",
+                    label=f"{f} (ECE {c['ece']:.3f})")
+    ax.set_xlabel("confidence of the decision")
+    ax.set_ylabel("accuracy")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("reliability of M1 / M2 decisions", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_scenes(res: EvalResult, frames: Mapping[str, Any], method: str, path_dir: Path,
+                per_condition: int = 2, condition_key: str = "occlusion") -> list[Path]:
+    """The paper's Fig. 4: per condition value the first ``per_condition`` frames (sorted ids), each object with
+    a green (correct) or red (wrong) box and its predicted name. ``frames``: frame id -> a loader returning a
+    :class:`thor2exp.data.frames.Frame` (only the chosen frames are loaded)."""
+    plt = _plt()
+    md = res.methods[method]
+    per_frame: dict[str, list[int]] = {}
+    for j, r in enumerate(res.rows):
+        per_frame.setdefault(res.objects[int(r)].frame_id, []).append(j)
+    by_cond: dict[str, list[str]] = {}
+    for fid in sorted(per_frame):
+        t = res.objects[int(res.rows[per_frame[fid][0]])].tags
+        by_cond.setdefault(str(t.get(condition_key, "all")), []).append(fid)
+    out = []
+    for cond in sorted(by_cond):
+        for fid in by_cond[cond][:per_condition]:
+            if fid not in frames:
+                continue
+            fr = frames[fid]()
+            fig, ax = plt.subplots(figsize=(8, 8 * fr.rgb.shape[0] / fr.rgb.shape[1]))
+            ax.imshow(fr.rgb)
+            ax.set_axis_off()
+            for j in per_frame[fid]:
+                o = res.objects[int(res.rows[j])]
+                ys, xs = np.nonzero(fr.labels == o.instance_id)
+                if not len(xs):
+                    continue
+                ok = int(md.label[j]) == int(res.y[j])
+                col = "lime" if ok else "red"
+                x0, y0, x1, y1 = xs.min(), ys.min(), xs.max(), ys.max()
+                ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec=col, lw=2))
+                ax.text(x0, max(y0 - 4, 0), res.class_names[int(md.label[j])], color=col, fontsize=8,
+                        va="bottom", bbox={"facecolor": "black", "alpha": 0.5, "pad": 1, "lw": 0})
+            ax.set_title(f"{fid} ({condition_key}={cond}, {method})", fontsize=8)
+            fig.tight_layout()
+            safe = fid.replace("/", "_")
+            out.append(_save(fig, Path(path_dir) / f"scene_{cond}_{safe}.png"))
+    return out
+
+
+def write_outputs(res: EvalResult, run_dir: Path, figures: bool = True,
+                  frames: Mapping[str, Any] | None = None, scenes_per_condition: int = 2,
+                  scene_method: str | None = None) -> dict[str, Any]:
+    """Write predictions.csv, metrics.json and (``figures``) the PNGs into ``run_dir``; return their paths."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Any] = {"predictions": str(write_predictions(res, run_dir / "predictions.csv")),
+                             "metrics": str(write_metrics(res.metrics, run_dir / "metrics.json"))}
+    if figures:
+        fig_dir = run_dir / "figures"
+        fig_dir.mkdir(exist_ok=True)
+        paths["confusion"] = [str(plot_confusion(d["confusion"], res.class_names, f"{m}: confusion (counts)",
+                                                 fig_dir / f"confusion_{m}.png"))
+                              for m, d in res.metrics["methods"].items()]
+        if res.metrics.get("calibration"):
+            paths["reliability"] = str(plot_reliability(res.metrics["calibration"], fig_dir / "reliability.png"))
+        if frames and scenes_per_condition > 0:
+            method = scene_method or list(res.methods)[-1]
+            paths["scenes"] = [str(p) for p in plot_scenes(res, frames, method, fig_dir, scenes_per_condition)]
+    return paths
