@@ -32,7 +32,6 @@ class EvalParams:
 
     methods: which of thor | m2_only | thor2 to decide (``thor`` needs M1 only, ``m2_only`` M2 only).
     fusion: how ``thor2`` combines M1 / M2: final (A17) | per_set | mean.
-    rules: the rule-code config (:func:`thor2exp.eval.rules.resolve_rules`; ``mode: none`` = confidence only).
     layer_source: ``view`` (L from the view facts, THOR) | ``max`` (always the library's largest L: the layer
         half of the ``no_object_unity`` ablation).
     strict: a missing (family, view set, L) model raises instead of being counted as ``no_model``.
@@ -42,7 +41,6 @@ class EvalParams:
 
     methods: tuple[str, ...] = METHODS
     fusion: str = "final"
-    rules: Mapping[str, Any] = field(default_factory=dict)
     layer_source: str = "view"
     strict: bool = False
     seed: int = 0

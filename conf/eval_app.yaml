@@ -1,0 +1,41 @@
+# thor2-eval: THOR / M2 only / THOR2 on a frame dataset with a trained library (docs/eval.md).
+#   thor2-eval library=outputs/train_app/<run> dataset=uwis dataset.root=/data/uwis
+#   thor2-eval library=... dataset=scenes dataset.root=outputs/default/scenes ablation=fusion_per_set
+#   thor2-eval -m library=... dataset.root=... ablation=thor,m2_only,thor2      # one run folder per ablation
+defaults:
+  - dataset: uwis
+  - descriptor: default
+  - colornet: default
+  - hydra: default
+  - _self_
+  - ablation: thor2          # conf/ablation/*.yaml: Hydra diffs over this config (thor2 = the defaults)
+
+library: ???               # a thor2-train run folder (its train_summary.json names the library) or the library folder
+cache_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/cache   # the descriptor cache (shared with thor2-prepare / thor2-train)
+eval:                      # thor2exp.eval.EvalParams
+  methods: [thor, m2_only, thor2]   # thor = M1 only; m2_only; thor2 = M1 + M2 fused
+  fusion: final            # final (A17: the more confident of the M1 / M2 decisions, tie M1) | per_set | mean
+  layer_source: view       # view (L from the view facts, THOR) | max (always the largest L)
+  strict: false            # true: a missing (family, view set, L) model is an error, not a counted no_model
+  seed: 0                  # bootstrap seed
+  bootstrap_resamples: 1000
+  conditions: [[environment, occlusion], [environment], [occlusion], [light], [category], [camera]]
+  mcnemar: [[thor, thor2]] # exact McNemar tests between these method pairs
+  ece_bins: 15
+rules:                     # THOR's rule codes (spec §6.6), thor2exp.eval.rules.resolve_rules
+  mode: auto               # auto (the table if it covers every class, else derived) | table | derive | none
+  table: uwis.yaml         # conf/rules/<name> or a path
+  variant: compat          # compat (as published, scissors [14]) | corrected (scissors [4])
+  dimensions: procedural   # derive from: procedural (thor2exp.render.procedural) or a YAML class -> [x, y, z]
+  procedural_seed: 0
+  tolerance: 0.2           # the 20 % threshold
+expect_weights: null       # null | last | best: require the library's models to have these weights
+prepare: true              # compute missing evaluation descriptors (false: only load; missing = error)
+prepare_workers: 1
+batch_size: 1024
+frames_per_unit: 64
+figures: true              # confusion matrices, reliability diagram, Fig. 4-style scenes
+scenes_per_condition: 2    # frames per occlusion level drawn with green / red boxes (0 = none)
+scene_method: null         # null = the last method (thor2 by default)
+progress: false
+ablation: thor2            # set by the ablation config (recorded in run_info.json)

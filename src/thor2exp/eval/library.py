@@ -1,0 +1,142 @@
+"""The one adapter from :class:`thor2exp.models.library.ModelLibrary` to the decision's :class:`Predictor`, and
+the check that a library was trained on the descriptors being evaluated.
+
+``descriptor key`` here = a hash of the descriptor-defining parameters (``descriptor.descriptors`` and
+``descriptor.view``: slicing, diagrams, images, TOPS2, layers, view normalisation); the cloud / synthetic /
+facts settings differ by design between the training views and the test frames. The library side is read from
+the training cache entry each model records (``cache_path``/meta.json), the evaluation side from the evaluation
+cache entry; the colour-network key is compared as recorded.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..hashing import stable_hash
+
+__all__ = ["LibraryPredictor", "resolve_library_dir", "descriptor_key_of", "library_keys", "check_library_keys"]
+
+
+def resolve_library_dir(path: str | Path) -> Path:
+    """A model library folder from ``library=``: a train run folder (its ``train_summary.json`` names the
+    library) or the library folder itself."""
+    p = Path(path)
+    if not p.is_dir():
+        raise ConfigError(f"library={p}: no such folder (a thor2-train run folder or its library_dir)")
+    summ = p / "train_summary.json"
+    if summ.is_file():
+        try:
+            lib = json.loads(summ.read_text())["library_dir"]
+        except (ValueError, KeyError) as e:
+            raise ConfigError(f"{summ}: unreadable train summary ({e}); pass the library folder instead") from e
+        lp = Path(lib)
+        if not lp.is_absolute() and not lp.is_dir():
+            lp = p / lib
+        return lp
+    return p
+
+
+def descriptor_key_of(describe: Mapping[str, Any]) -> str:
+    """The descriptor key of a (JSON view of) DescribeParams: its ``descriptors`` and ``view`` blocks."""
+    try:
+        return stable_hash("thor2exp.descriptor", describe["descriptors"], describe["view"], length=16)
+    except KeyError as e:
+        raise ConfigError(f"descriptor parameters without the {e} block; the cache entry is from another "
+                          f"version, rebuild it") from None
+
+
+def _entry_describe(cache_path: str | Path) -> Mapping[str, Any] | None:
+    meta = Path(cache_path) / "meta.json"
+    try:
+        return json.loads(meta.read_text())["config"]["describe"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+class LibraryPredictor:
+    """:class:`~thor2exp.eval.decision.Predictor` over a ModelLibrary (inference mode, float32, no grad)."""
+
+    def __init__(self, library: Any, batch_size: int = 16384):
+        self.library = library
+        self.batch_size = int(batch_size)
+        names = None
+        dims: dict[str, int] = {}
+        for key in library:
+            lm = library[key]
+            cn = tuple(lm.info["class_names"])
+            if names is None:
+                names, first = cn, lm.path
+            elif cn != names:
+                raise ConfigError(f"model library {library.root}: {lm.path} has classes {list(cn)} but {first} has "
+                                  f"{list(names)}; every model of a library must share one class list")
+            fam = str(lm.info["family"])
+            d = int(lm.info["per_layer_dim"])
+            if dims.setdefault(fam, d) != d:
+                raise ConfigError(f"{lm.path}: per_layer_dim {d}, other {fam} models have {dims[fam]}")
+        self.class_names: tuple[str, ...] = tuple(names or ())
+        self._dims = dims
+        self.max_layers = max(int(k[2]) for k in library)
+        self.families = tuple(sorted(dims))
+
+    def per_layer_dim(self, family: str) -> int:
+        if family not in self._dims:
+            raise ConfigError(f"model library {self.library.root}: no {family} models (families {list(self._dims)})")
+        return self._dims[family]
+
+    def has(self, family: str, view_set: str, layers: int) -> bool:
+        return (family, view_set, int(layers)) in self.library.models
+
+    def predict(self, family: str, view_set: str, layers: int, x: np.ndarray) -> np.ndarray:
+        import torch
+
+        model = self.library[(family, view_set, int(layers))].model
+        xs = np.ascontiguousarray(x, dtype=np.float32)
+        out = np.empty((len(xs), len(self.class_names)), dtype=np.float32)
+        with torch.inference_mode():
+            for i in range(0, len(xs), self.batch_size):
+                out[i:i + self.batch_size] = model.predict_proba(torch.from_numpy(xs[i:i + self.batch_size])).numpy()
+        return out
+
+
+def library_keys(library: Any, family: str) -> tuple[str | None, str | None, str]:
+    """(descriptor key, colour-network key, where) of a family's models; the models must agree."""
+    seen: dict[tuple[str | None, str | None], str] = {}
+    for key in library:
+        if key[0] != family:
+            continue
+        lm = library[key]
+        desc = _entry_describe(lm.info.get("cache_path", ""))
+        dk = None if desc is None else descriptor_key_of(desc)
+        seen.setdefault((dk, lm.info.get("colornet_key")), str(lm.path))
+    if len(seen) > 1:
+        raise ConfigError(f"model library {library.root}: the {family} models were trained on different descriptors: "
+                          f"{ {v: k for k, v in seen.items()} }")
+    (dk, ck), where = next(iter(seen.items()))
+    return dk, ck, where
+
+
+def check_library_keys(library: Any, families: tuple[str, ...], eval_descriptor_key: str,
+                       eval_colornet_key: str | None, eval_where: str) -> dict[str, Any]:
+    """Raise :class:`ConfigError` naming both keys when a family's models were trained on other descriptors (or
+    another colour network) than the evaluation cache holds. M1 (TOPS) does not depend on the colour network.
+    Returns the keys compared (for metrics.json)."""
+    out = {"eval": {"descriptor_key": eval_descriptor_key, "colornet_key": eval_colornet_key}}
+    for f in families:
+        dk, ck, where = library_keys(library, f)
+        if dk is None:
+            raise ConfigError(f"{where}: its training cache entry (model.json cache_path) is not readable, so the "
+                              f"descriptor key of the library cannot be checked against {eval_where}")
+        if dk != eval_descriptor_key:
+            raise ConfigError(f"descriptor key mismatch: the {f} library ({where}) was trained on descriptor key "
+                              f"{dk} but the evaluation cache ({eval_where}) has descriptor key {eval_descriptor_key}; "
+                              f"evaluate with the descriptor settings the library was trained with")
+        if f == "m2" and ck != eval_colornet_key:
+            raise ConfigError(f"colour-network key mismatch: the m2 library ({where}) was trained with colornet key "
+                              f"{ck} but the evaluation cache ({eval_where}) has colornet key {eval_colornet_key}")
+        out[f] = {"descriptor_key": dk, "colornet_key": ck}
+    return out

@@ -1,0 +1,94 @@
+"""The evaluation as a LightningModule: ``trainer.predict`` / ``trainer.test`` over :class:`EvalDataModule`.
+
+Each batch (``index``, ``tops``, ``tops2`` = X_Lmax rows) fills the per-set softmax of its objects
+(:func:`thor2exp.eval.evaluate.predict_batch`); at the end of the epoch the decision runs once over every object
+(:func:`finish_evaluation`) and the result is :attr:`EvalModule.result`. ``trainer.test`` also logs
+``test/acc/<method>`` (the All accuracy).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import lightning as L
+import numpy as np
+
+from ..errors import ConfigError
+from .decision import Predictor
+from .evaluate import EvalParams, EvalPlan, EvalResult, ObjectInfo, finish_evaluation, plan_evaluation, predict_batch
+
+__all__ = ["EvalModule", "objects_from_records", "FEATURE_KEYS"]
+
+#: family -> the EvalDataset batch key holding its X_Lmax
+FEATURE_KEYS = {"m1": "tops", "m2": "tops2"}
+
+
+def objects_from_records(records) -> list[ObjectInfo]:
+    """ObjectInfo per :class:`thor2exp.data.datamodules.EvalRecord` (in record order = descriptor row order)."""
+    out = []
+    for i, r in enumerate(records):
+        if r.index != i:
+            raise ConfigError(f"evaluation record {i} has descriptor row {r.index}; records must be in row order")
+        out.append(ObjectInfo(r.frame_id, int(r.instance_id), r.class_name, r.tags, r.view))
+    return out
+
+
+class EvalModule(L.LightningModule):
+    """Wrap the decision for a Trainer. ``predictor``: a :class:`Predictor` (e.g. LibraryPredictor);
+    ``objects``: ObjectInfo per dataset row; ``possible``: the rule matrix (None = confidence only);
+    ``extra_excluded``: reason -> count excluded before (the cache's skips); ``rule_info``: for metrics.json."""
+
+    def __init__(self, predictor: Predictor, objects, params: EvalParams, possible: np.ndarray | None,
+                 max_layers: int, extra_excluded: Mapping[str, int] | None = None,
+                 rule_info: Mapping[str, Any] | None = None):
+        super().__init__()
+        self.predictor, self.params, self.possible = predictor, params, possible
+        self.extra_excluded, self.rule_info = dict(extra_excluded or {}), rule_info
+        self.objects = list(objects)
+        self.max_layers = int(max_layers)
+        self.result: EvalResult | None = None
+        self._reset()
+
+    def _reset(self) -> None:
+        self.plan: EvalPlan = plan_evaluation(self.objects, self.predictor.class_names, self.params, self.max_layers)
+        self._pos = np.full(len(self.objects), -1, dtype=np.int64)
+        self._pos[self.plan.rows] = np.arange(len(self.plan.rows))
+
+    def _step(self, batch: Mapping[str, Any]) -> int:
+        idx = batch["index"].cpu().numpy()
+        pos = self._pos[idx]
+        sel = pos >= 0
+        if sel.any():
+            x = {}
+            for f in self.plan.families:
+                k = FEATURE_KEYS[f]
+                if k not in batch:
+                    raise ConfigError(f"family {f} needs {k} batches: give the EvalDataModule a colour network")
+                x[f] = batch[k].cpu().numpy()[sel]
+            predict_batch(self.plan, self.predictor, pos[sel], x)
+        return int(sel.sum())
+
+    def on_predict_epoch_start(self) -> None:
+        self._reset()
+
+    def on_test_epoch_start(self) -> None:
+        self._reset()
+
+    def predict_step(self, batch, batch_idx: int, dataloader_idx: int = 0) -> int:
+        return self._step(batch)
+
+    def test_step(self, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._step(batch)
+
+    def on_predict_epoch_end(self) -> None:
+        self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info)
+
+    def on_test_epoch_end(self) -> None:
+        self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info)
+        for m, d in self.result.metrics["methods"].items():
+            a = d["accuracy"]["All"]["All"]["accuracy"]
+            if a is not None and a == a:
+                self.log(f"test/acc/{m}", float(a), batch_size=max(1, len(self.result.rows)))
+
+    def configure_optimizers(self):  # evaluation only
+        return None
