@@ -4,12 +4,14 @@
   published (``compat``, scissors [14] included) and a ``corrected`` variant (scissors [4]).
 * For any other class list the codes are **derived from the objects' dimensions** with the paper's 20 %
   threshold (:func:`derive_codes`): an object with AABB extents d1 ≥ d2 ≥ d3 has the three face areas
-  d1·d2, d1·d3, d2·d3. THOR's ``cmp3`` of these areas (tolerance 0.2) gives a code whose *shape class* is
-  permutation invariant: 0 (all similar) -> [0]; 11 / 21 / 31 (two similar, the third smaller: a can or a
-  screwdriver) -> [11, 21, 31]; 12 / 22 / 32 (two similar, the third greater: a plate, a box) -> [12, 22, 32];
-  4 (all different) -> [4]. A face seen from any side gives one of the codes of that class, so the class's code
-  set is the three permutations. THOR's own table is not fully reproduced by this (mug and pitcher_base list
-  two shape classes, tennis_ball lists [12, 22, 32] rather than [0]): the published table was made by hand.
+  d1·d2, d1·d3, d2·d3. THOR's ``cmp3`` (tolerance 0.2) of these areas in each of the 6 orders in which a
+  camera can see them (a1 = the camera-facing face) gives codes; each code stands for its *shape class*:
+  0 (all similar) -> [0]; 11 / 21 / 31 (two similar, the third smaller: a can, a screwdriver) -> [11, 21, 31];
+  12 / 22 / 32 (two similar, the third greater: a plate, a bowl) -> [12, 22, 32]; 4 (all different) -> [4].
+  The class's codes are the union over the 6 orders. For clear-cut shapes that is one shape class; the 20 %
+  similarity is not transitive, so a borderline object (areas a ≈ b ≈ c but a ≉ c, e.g. a mug) gets two, as
+  THOR's mug [0, 11, 21, 31] and pitcher_base [11, 21, 31, 4] do. THOR's table is hand-made and is not
+  reproduced everywhere (tennis_ball is listed as [12, 22, 32], a ball derives [0]).
 * ``mode=none``: no rule matrix (confidence only, the ``no_rule_codes`` ablation).
 """
 
@@ -71,10 +73,16 @@ def load_table(path: str | Path, variant: str = "compat") -> RuleCodes:
 
 def shape_codes(extent: Sequence[float], tolerance: float = 0.20) -> tuple[int, ...]:
     """The rule codes of one object from its AABB extents (any order, any unit): see the module docstring."""
+    from itertools import permutations
+
     d = sorted((float(v) for v in extent), reverse=True)
     if len(d) != 3 or not all(np.isfinite(d)) or d[2] <= 0:
         raise ConfigError(f"object dimensions {list(extent)}: need three finite extents > 0")
-    return SHAPE_CLASSES[cmp3(d[0] * d[1], d[0] * d[2], d[1] * d[2], tolerance)]
+    areas = (d[0] * d[1], d[0] * d[2], d[1] * d[2])
+    codes = set()
+    for a in permutations(areas):  # the 20 % similarity is not transitive: borderline objects get two classes
+        codes.update(SHAPE_CLASSES[cmp3(*a, tolerance)])
+    return tuple(c for c in RETURN_CODES if c in codes)
 
 
 def derive_codes(dimensions: Mapping[str, Sequence[float]], tolerance: float = 0.20) -> RuleCodes:
