@@ -36,7 +36,7 @@ def accuracy(pred: np.ndarray, target: np.ndarray, n_classes: int) -> float:
         return float("nan")
     torch, mca, _ = _tm()
     return float(mca(torch.from_numpy(np.asarray(pred, np.int64)), torch.from_numpy(np.asarray(target, np.int64)),
-                     num_classes=n_classes, average="micro"))
+                     num_classes=n_classes, average="micro", validate_args=False))
 
 
 def bootstrap_interval(correct: int, n: int, seed: Sequence[int] | int, resamples: int = 1000,
@@ -87,20 +87,44 @@ def calibration(prob: np.ndarray, correct: np.ndarray, n_bins: int = 15) -> dict
 def condition_groups(tags: Sequence[Mapping[str, Any]], conditions: Sequence[Sequence[str]] = DEFAULT_CONDITIONS
                      ) -> dict[str, dict[str, np.ndarray]]:
     """Group name (``"environment,occlusion"``) -> value (``"lounge,high"``) -> row indices, for the groups
-    whose keys every record's tags hold; ``{"All": {"All": all rows}}`` first."""
+    whose keys every record's tags hold; ``{"All": {"All": all rows}}`` first. Values sort as strings."""
     n = len(tags)
     out: dict[str, dict[str, np.ndarray]] = {"All": {"All": np.arange(n)}}
+    cols: dict[str, tuple[np.ndarray, np.ndarray] | None] = {}
+    missing = object()
+
+    def column(k: str):
+        if k not in cols:
+            vals = [t.get(k, missing) for t in tags]
+            if any(v is missing for v in vals):
+                cols[k] = None
+            else:
+                uniq, inv = np.unique(np.array([str(v) for v in vals], dtype=object).astype(str), return_inverse=True)
+                cols[k] = (uniq, inv.astype(np.int64))
+        return cols[k]
+
     for keys in conditions:
         keys = tuple(keys)
-        if n == 0 or not all(all(k in t for k in keys) for t in tags):
+        if n == 0:
             continue
-        vals = [",".join(str(t[k]) for k in keys) for t in tags]
-        uniq = sorted(set(vals))
-        inv = {v: i for i, v in enumerate(uniq)}
-        codes = np.fromiter((inv[v] for v in vals), dtype=np.int64, count=n)
-        order = np.argsort(codes, kind="stable")
-        bounds = np.searchsorted(codes[order], np.arange(len(uniq) + 1))
-        out[",".join(keys)] = {u: order[bounds[i]:bounds[i + 1]] for i, u in enumerate(uniq)}
+        cs = [column(k) for k in keys]
+        if any(c is None for c in cs):
+            continue
+        code = np.zeros(n, dtype=np.int64)
+        for uniq, inv in cs:
+            code = code * len(uniq) + inv
+        order = np.argsort(code, kind="stable")
+        sc = code[order]
+        starts = np.flatnonzero(np.r_[True, sc[1:] != sc[:-1]])
+        ends = np.r_[starts[1:], n]
+        group: dict[str, np.ndarray] = {}
+        for a, b in zip(starts, ends):
+            c, parts = int(sc[a]), []
+            for uniq, _ in reversed(cs):
+                parts.append(str(uniq[c % len(uniq)]))
+                c //= len(uniq)
+            group[",".join(reversed(parts))] = order[a:b]
+        out[",".join(keys)] = dict(sorted(group.items()))
     return out
 
 
