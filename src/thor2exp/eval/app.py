@@ -103,6 +103,8 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     t1 = time.perf_counter()
     trainer.predict(module, dataloaders=dm.predict_dataloader(), return_predictions=False)
     res = module.result
+    if trainer.interrupted or res is None:
+        raise KeyboardInterrupt("thor2-eval was interrupted before the decision; nothing was written")
     res.metrics["keys"] = keys
     res.metrics["library"] = str(lib.root)
     res.metrics["cache"] = eval_where
