@@ -247,7 +247,8 @@ def test_every_ablation_composes(name):
     expect = {"sigma2_005": lambda: d.descriptors.tops2.strip_width == 0.05,
               "sigma2_010": lambda: d.descriptors.tops2.strip_width == 0.1,
               "phi_slice_fraction": lambda: d.descriptors.tops2.phi_norm == "slice_fraction",
-              "reference_descriptors": lambda: d.cloud.boundary_compat and d.view.obb == "open3d",
+              "reference_descriptors": lambda: d.cloud.boundary_compat and d.view.obb == "open3d"
+              and d.cloud.voxel_order == "open3d",
               "colornet_grid16": lambda: cfg["colornet"]["grid_levels"] == 16,
               "colornet_grid64": lambda: cfg["colornet"]["grid_levels"] == 64,
               "colornet_arctan": lambda: cfg["colornet"]["hue_mode"] == "arctan",

@@ -135,8 +135,8 @@ def test_predict_sets_groups_by_set_and_layer():
 
 
 def test_view_layers_accessor_and_plan():
-    old = SimpleNamespace(layer=6, model_sets=("front", "side"), return_code=11)
-    new = SimpleNamespace(layers=3, layer=99, model_sets=("top",), return_code=21)
+    old = SimpleNamespace(layers=7, model_sets=("front", "side"), return_code=11)
+    new = SimpleNamespace(layers=3, model_sets=("top",), return_code=21)
     assert view_layers(old) == 7 and view_layers(new) == 3
     plan = plan_from_views([old, new], max_layers=5)
     assert plan.sets.tolist() == [[0, 1], [2, -1]] and plan.layers.tolist() == [5, 3]

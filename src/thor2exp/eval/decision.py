@@ -47,15 +47,9 @@ METHODS = ("thor", "m2_only", "thor2")
 
 
 def view_layers(view: Any) -> int:
-    """L (1-based, the model with L layers) of a :class:`~thor2exp.geometry.ViewFacts`.
-
-    The one accessor of the layer count: ``view.layers`` (1-based, the vocabulary's L) where it exists, else
-    today's ``view.layer`` (0-based l, THOR's ``selectLayerForPred``) + 1.
-    """
-    v = getattr(view, "layers", None)
-    if v is not None:
-        return int(v)
-    return int(view.layer) + 1
+    """L (1-based, the model with L layers) of a :class:`~thor2exp.geometry.ViewFacts`: the one place that reads
+    the layer count of the view facts (``ViewFacts.layers``)."""
+    return int(view.layers)
 
 
 def code_index(codes: np.ndarray) -> np.ndarray:
