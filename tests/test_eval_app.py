@@ -260,3 +260,31 @@ def test_every_ablation_composes(name):
               "best_checkpoint": lambda: cfg["expect_weights"] == "best",
               "thor2": lambda: cfg["eval"]["fusion"] == "final" and len(cfg["eval"]["methods"]) == 3}
     assert expect[name]()
+
+
+def test_multirun_ablations_and_sigint(setup, tmp_path):
+    import signal
+    import time
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-c", "from thor2exp.cli import evaluate; evaluate()"]
+    # (hydra.sweep.dir given: conf/hydra/default.yaml's ${hydra:job.config_name} does not resolve at sweep time)
+    proc = subprocess.run([*cmd, "-m", *eval_over(setup, "figures=false"), "ablation=thor,no_rule_codes",
+                           f"hydra.sweep.dir={tmp_path / 'sweep'}"],
+                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    docs = sorted((tmp_path / "sweep").glob("*/metrics.json"))
+    assert len(docs) == 2
+    settings = sorted(json.loads(p.read_text())["settings"]["rules"]["mode"] for p in docs)
+    assert settings == ["auto", "none"]
+    # Ctrl-C while the app runs: it stops, and no half-written metrics file is left
+    p = subprocess.Popen([*cmd, *eval_over(setup, "figures=false")], env=dict(env, THOR2EXP_OUTPUTS=str(tmp_path / "o2")),
+                         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    time.sleep(4.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    if p.returncode == 0:  # finished before the signal arrived: then everything must be there
+        assert len(list((tmp_path / "o2").rglob("metrics.json"))) == 1
+    else:
+        assert not list((tmp_path / "o2").rglob("metrics.json")) and not list((tmp_path / "o2").rglob("*.tmp*"))
