@@ -131,17 +131,18 @@ def _decide_and_measure(n: int, rng) -> tuple[float, float]:
 def run(quick: bool = False) -> list[dict]:
     import torch
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # the decision / metrics part: tiny torch ops, threads only add overhead (measured)
     rng = np.random.default_rng(0)
     n = 10_000 if quick else 100_000
     _decide_and_measure(1000, np.random.default_rng(9))  # imports and first calls (torchmetrics, scipy) untimed
     t_plan, t_dec = _decide_and_measure(n, rng)
     rows = [result("eval_decision_fusion_metrics", n / t_dec, "objects/s", ">= 20000", n / t_dec >= 20000,
                    records=n, seconds=round(t_dec, 3), plan_seconds=round(t_plan, 3),
-                   note="plan = building the decision arrays from the records' view facts (Python objects)")]
+                   note="1 torch thread; plan = building the decision arrays from the records' view facts")]
 
     from thor2exp.eval.evaluate import EvalParams, finish_evaluation, plan_evaluation, predict_batch
 
+    torch.set_num_threads(2)  # the forward passes: the 2 cores
     nf = 2_000 if quick else 10_000  # the forward passes dominate: ~20 M multiply-adds per object
     chunk = min(nf, 10_000)
     objs, _ = _objects(nf, np.random.default_rng(1))
