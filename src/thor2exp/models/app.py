@@ -25,14 +25,18 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from ..config import to_plain
-from ..errors import ConfigError, require_keys
+from ..errors import ConfigError, Thor2Error, require_keys
 from ..runinfo import atomic_write_text, git_commit, write_run_info
-from .data import FAMILIES, LibraryData, library_data
+from .data import FAMILIES, LibraryData, library_data, with_nonfinite_count
 from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model
 from .mlp import MLPParams
 from .training import LibraryModule, TrainParams
 
-__all__ = ["run_train", "TRAINER_NAMES", "LOGGER_NAMES", "build_trainer_kwargs", "build_logger"]
+__all__ = ["run_train", "TrainingInterrupted", "TRAINER_NAMES", "LOGGER_NAMES", "build_trainer_kwargs", "build_logger"]
+
+class TrainingInterrupted(Thor2Error):
+    """Training stopped before its last epoch (SIGINT / SIGTERM); the checkpoint is kept for a resume."""
+
 
 _APP_KEYS = ("dataset", "descriptor", "colornet", "model", "train", "trainer", "logger", "hydra", "family",
              "view_set", "layers", "library_dir", "cache_dir", "seed", "split", "batch_size", "num_workers", "group",
@@ -154,7 +158,7 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
     if resume:
         import torch
 
-        saved = torch.load(str(ckpt), map_location="cpu", weights_only=False).get("hyper_parameters", {})
+        saved = torch.load(str(ckpt), map_location="cpu", weights_only=True).get("hyper_parameters", {})
         if {k: saved.get(k) for k in hparams} != json.loads(json.dumps(hparams)):
             raise ConfigError(f"{ckpt}: the interrupted run had other settings than this one; delete {work} to "
                               f"start these models afresh")
@@ -167,12 +171,20 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
                         enable_progress_bar=bool(c.get("progress", True)),
                         **build_trainer_kwargs(c.get("trainer")))
     t0 = time.perf_counter()
-    trainer.fit(module, datamodule=data.datamodule, ckpt_path=str(ckpt) if resume else None)
+    try:
+        trainer.fit(module, datamodule=data.datamodule, ckpt_path=str(ckpt) if resume else None, weights_only=True)
+    except (KeyboardInterrupt, SystemExit) as e:
+        # Lightning turns SIGINT into a graceful stop + exit(1) and SIGTERM into exit(0): never a success here
+        raise TrainingInterrupted(
+            f"training of {family}/{view_set}/{name} was interrupted ({type(e).__name__}); no model folder was "
+            f"written. Rerun the same command to resume from {ckpt}"
+            + ("" if ckpt.is_file() else " (no checkpoint yet: it restarts)")) from e
     if logger is not None and hasattr(logger, "experiment") and type(logger).__name__ == "WandbLogger":
         logger.experiment.finish()
     if trainer.interrupted or trainer.current_epoch < train_cfg.epochs:
-        raise KeyboardInterrupt(f"training of {family}/{view_set}/{name} was interrupted at epoch "
-                                f"{trainer.current_epoch}; rerun to resume from {ckpt}")
+        raise TrainingInterrupted(f"training of {family}/{view_set}/{name} was stopped at epoch "
+                                  f"{trainer.current_epoch} of {train_cfg.epochs} (a signal); no model folder was "
+                                  f"written. Rerun the same command to resume from {ckpt}")
     seconds = time.perf_counter() - t0
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     out = []
@@ -248,12 +260,13 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                                 colornet=colornet, split=c.get("split"), batch_size=int(c.get("batch_size", 32)),
                                 seed=seed, num_workers=int(c.get("num_workers", 0)),
                                 prepare=bool(c.get("prepare", True)) and rank == 0, prepare_workers=int(c.get("prepare_workers", 1)),
-                                progress=bool(c.get("progress", True)) and rank == 0)
+                                progress=bool(c.get("progress", True)) and rank == 0, count=False)
             want = list(range(1, data.max_layers + 1)) if c.get("layers") is None else [int(v) for v in c["layers"]]
             if any(v < 1 for v in want):
                 raise ConfigError(f"train_app.layers={want}: layer counts start at 1")
             done = [v for v in want if _finished(model_dir(lib_dir, family, view_set, v), data, seed)]
-            jobs.append((data, want, [v for v in want if v not in done]))
+            todo = [v for v in want if v not in done]
+            jobs.append((with_nonfinite_count(data) if todo else data, want, todo))
     n_todo = sum(len(t) for _, _, t in jobs)
     bar = None
     if rank == 0 and bool(c.get("progress", True)):
@@ -292,7 +305,8 @@ def _format_summary(s: Mapping[str, Any]) -> str:
     for j in s["jobs"]:
         lines.append(f"  {j['family']}/{j['view_set']:<6} L_max={j['max_layers']} trained {j['trained'] or '-'} "
                      f"skipped {j['skipped'] or '-'}  samples {j['samples']} (missing {j['missing_samples']}), "
-                     f"non-finite values replaced {j['nonfinite_replaced']}")
+                     f"non-finite values replaced "
+                     f"{'(not counted: nothing to train)' if j['nonfinite_replaced'] is None else j['nonfinite_replaced']}")
     for t in s["trained"]:
         m = t["metrics"]
         acc = m.get("val/acc")

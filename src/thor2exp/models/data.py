@@ -8,14 +8,15 @@ reads the first l·per_layer_dim columns of the same batches), with the facts a 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import numpy as np
 
 from ..errors import CacheError, ConfigError
 
-__all__ = ["FAMILIES", "LibraryData", "library_data", "count_nonfinite"]
+__all__ = ["FAMILIES", "LibraryData", "library_data", "check_training_classes", "count_nonfinite",
+           "with_nonfinite_count"]
 
 #: family -> descriptor kind: M1 = TOPS, M2 = TOPS2 (THOR2).
 FAMILIES = {"m1": "tops", "m2": "tops2"}
@@ -44,13 +45,23 @@ class LibraryData:
     descriptor_key: str
     colornet_key: str | None
     cache_path: str
-    nonfinite: int
+    nonfinite: int | None
     summary: Mapping[str, Any] = field(default_factory=dict)
     datamodule: Any = None
 
     @property
     def n_classes(self) -> int:
         return len(self.class_names)
+
+
+def check_training_classes(labels: np.ndarray, class_names, view_set: str, where: str) -> None:
+    """Every class must have training samples (a model cannot learn a class it never sees)."""
+    counts = np.bincount(np.asarray(labels, dtype=np.int64), minlength=len(class_names))
+    empty = [class_names[i] for i in np.flatnonzero(counts == 0)]
+    if empty:
+        raise ConfigError(f"view set {view_set!r} of {where}: no training samples for class(es) {empty}; render and "
+                          f"describe their views (their views were all skipped or missing), or drop the objects "
+                          f"from the library")
 
 
 def count_nonfinite(images, embeddings, rows: np.ndarray, layers: int, chunk: int = 2048) -> int:
@@ -67,13 +78,14 @@ def count_nonfinite(images, embeddings, rows: np.ndarray, layers: int, chunk: in
 def library_data(family: str, view_set: str, root: str, cache_dir: str, *, descriptor: Mapping[str, Any] | None = None,
                  colornet: Mapping[str, Any] | None = None, split: Mapping[str, Any] | None = None,
                  batch_size: int = 32, seed: int = 0, num_workers: int = 0, prepare: bool = True,
-                 prepare_workers: int = 1, progress: bool = False) -> LibraryData:
+                 prepare_workers: int = 1, progress: bool = False, count: bool = True) -> LibraryData:
     """Prepare (``prepare=True``) or only load the descriptor cache and set up X_Lmax of (family, view set).
 
-    Raises :class:`ConfigError` for an unknown family, a class without training samples, or a missing /
+    ``count=False`` leaves :attr:`LibraryData.nonfinite` None (it reads every descriptor once; see
+    :func:`with_nonfinite_count`). Raises :class:`ConfigError` for an unknown family, a class without training samples, or a missing /
     corrupt cache when ``prepare=False`` (naming the entry and the command that builds it).
     """
-    from ..data import cache as cache_mod
+    from .. import cache as cache_mod
     from ..data.datamodules import SyntheticLibraryDataModule
 
     if family not in FAMILIES:
@@ -97,19 +109,24 @@ def library_data(family: str, view_set: str, root: str, cache_dir: str, *, descr
     max_layers = int(min(max(int(n_layers.max()) if len(n_layers) else 1, 1), stored))
     dm = SyntheticLibraryDataModule(str(root), str(cache_dir), layers=max_layers, **common)
     dm.setup("fit")
-    counts = np.bincount(dm.train_set.labels, minlength=dm.n_classes)
-    empty = [dm.class_names[i] for i in np.flatnonzero(counts == 0)]
-    if empty:
-        raise ConfigError(f"view set {view_set!r} of {entry.path}: no training samples for class(es) {empty}; "
-                          f"render and describe their views (or drop the objects from the library)")
+    check_training_classes(dm.train_set.labels, dm.class_names, view_set, str(entry.path))
     colornet_key = None
     if dm.colornet is not None:
         from ..color.network import params_key
 
         colornet_key = params_key(dm.colornet)
     emb = dm.train_set.embeddings if kind == "tops2" else None
-    nonfinite = count_nonfinite(dm.train_set.images, emb, dm.rows.rows, max_layers)
+    nonfinite = count_nonfinite(dm.train_set.images, emb, dm.rows.rows, max_layers) if count else None
     return LibraryData(family=family, view_set=view_set, kind=kind, class_names=tuple(dm.class_names),
                        per_layer_dim=int(dm.input_dim // max_layers), max_layers=max_layers,
                        descriptor_key=str(entry.key), colornet_key=colornet_key, cache_path=str(entry.path),
                        nonfinite=nonfinite, summary=dm.summary(), datamodule=dm)
+
+
+def with_nonfinite_count(data: LibraryData) -> LibraryData:
+    """``data`` with :attr:`LibraryData.nonfinite` counted (once; a no-op when it is already known)."""
+    if data.nonfinite is not None:
+        return data
+    dm = data.datamodule
+    emb = dm.train_set.embeddings if data.kind == "tops2" else None
+    return replace(data, nonfinite=count_nonfinite(dm.train_set.images, emb, dm.rows.rows, data.max_layers))
