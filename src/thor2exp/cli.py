@@ -172,9 +172,9 @@ def train(cfg: DictConfig) -> None:
     run_train(cfg, _run_dir())
 
 
-@hydra.main(config_path=CONF_DIR, config_name="eval_app", version_base="1.3")
+@hydra.main(config_path=CONF_PATH, config_name="eval_app", version_base="1.3")
 def evaluate(cfg: DictConfig) -> None:
     """Evaluate THOR / M2 only / THOR2 with a trained library on a frame dataset (thor2-eval)."""
     from thor2exp.eval.app import run_eval
 
-    run_eval(cfg, _run_dir())
+    run_app("thor2-eval", run_eval, cfg, ("cache_dir",))

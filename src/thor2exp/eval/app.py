@@ -30,7 +30,7 @@ from .rules import resolve_rules
 
 __all__ = ["run_eval"]
 
-_APP_KEYS = ("dataset", "descriptor", "colornet", "hydra", "library", "cache_dir", "eval", "rules", "prepare",
+_APP_KEYS = ("paths", "dataset", "descriptor", "colornet", "hydra", "library", "cache_dir", "eval", "rules", "prepare",
              "prepare_workers", "batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method",
              "progress", "expect_weights", "ablation")
 
