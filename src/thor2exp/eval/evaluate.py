@@ -20,7 +20,7 @@ from . import metrics as M
 from .decision import (FAMILIES, FUSIONS, METHODS, DecisionPlan, FamilyDecision, MethodDecision, Predictor,
                        decide_methods, plan_from_views, predict_sets)
 
-__all__ = ["EvalParams", "ObjectInfo", "EvalPlan", "EvalResult", "plan_evaluation", "predict_batch",
+__all__ = ["EvalParams", "ObjectInfo", "EvalPlan", "EvalResult", "plan_views", "plan_evaluation", "predict_batch",
            "finish_evaluation", "evaluate_arrays", "LAYER_SOURCES"]
 
 LAYER_SOURCES = ("view", "max")
@@ -106,6 +106,16 @@ class EvalPlan:
     filled: np.ndarray | None = None
 
 
+def plan_views(views: Sequence[Any], params: EvalParams, max_layers: int) -> DecisionPlan:
+    """The :class:`DecisionPlan` of objects' view facts under ``params.layer_source`` (L clamped to the library's
+    ``max_layers``; ``max``: always ``max_layers``). Shared by :func:`plan_evaluation` and the robot recogniser
+    (:mod:`thor2exp.recognize`), so both plan one way."""
+    plan = plan_from_views(views, max_layers=max_layers)
+    if params.layer_source == "max":
+        plan = DecisionPlan(plan.sets, np.full_like(plan.layers, int(max_layers)), plan.return_code)
+    return plan
+
+
 def plan_evaluation(objects: Sequence[ObjectInfo], class_names: Sequence[str], params: EvalParams,
                     max_layers: int) -> EvalPlan:
     """Exclude objects whose class the library does not know (``unknown_class``) or that have no view facts
@@ -120,9 +130,7 @@ def plan_evaluation(objects: Sequence[ObjectInfo], class_names: Sequence[str], p
         else:
             keep.append(i)
     rows = np.asarray(keep, dtype=np.int64)
-    plan = plan_from_views([objects[i].view for i in keep], max_layers=max_layers)
-    if params.layer_source == "max":
-        plan = DecisionPlan(plan.sets, np.full_like(plan.layers, int(max_layers)), plan.return_code)
+    plan = plan_views([objects[i].view for i in keep], params, max_layers)
     y = np.fromiter((index[objects[i].class_name] for i in keep), dtype=np.int64, count=len(keep))
     m, c = len(rows), len(class_names)
     ep = EvalPlan(objects, tuple(class_names), rows, plan, y, excluded, params.families)

@@ -1,0 +1,118 @@
+"""The robot recogniser: it reproduces thor2-eval's predictions.csv for the same frames, bad frames give
+per-instance reasons, a dead describer worker is replaced and the frame retried once."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from test_eval_app import K, compose_cfg, eval_over, setup  # noqa: F401 (the trained library fixture)
+
+
+def _frames(scenes):
+    from thor2exp.data.frames import build_reader
+
+    reader = build_reader({"_target_": "uwis", "root": str(scenes), "classes": ["red_box", "blue_slab", "mug"],
+                           "intrinsics": K.to_dict()})
+    return {fid: reader.load(fid) for fid in reader.frame_ids()}
+
+
+@pytest.fixture(scope="module")
+def frames(setup):  # noqa: F811
+    return _frames(setup["scenes"])
+
+
+@pytest.fixture(scope="module")
+def rec(setup):  # noqa: F811
+    from thor2exp.recognize import Recognizer
+
+    r = Recognizer.load(setup["train_run"], method="thor2", rules={"dimensions": str(setup["dims"])})
+    yield r
+    r.close()
+
+
+def _f(x):
+    return f"{float(x):.6f}"
+
+
+def test_reproduces_eval_predictions(setup, frames, rec, tmp_path):  # noqa: F811
+    from thor2exp.eval.app import run_eval
+
+    run_eval(compose_cfg("eval_app", eval_over(setup, "figures=false")), tmp_path / "ev")
+    with open(tmp_path / "ev" / "predictions.csv") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["status"] == "evaluated"]
+    assert len(rows) == 8
+    got = {fid: {r.instance_id: r for r in rec(f.rgb, f.depth_m, f.labels, f.intrinsics)}
+           for fid, f in frames.items()}
+    for row in rows:
+        r = got[row["frame_id"]][int(row["instance_id"])]
+        assert r.recognised, r
+        assert r.label == row["thor2_label"] and _f(r.probability) == row["thor2_prob"]
+        assert r.decided_by == row["thor2_decided_by"]
+        assert "+".join(r.view_sets) == row["m1_sets"] and str(r.layers) == row["m1_layers"]
+        fam = {f: (lab, p, path) for f, lab, p, path in r.families}
+        for f in ("m1", "m2"):
+            assert fam[f][0] == row[f"{f}_label"] and _f(fam[f][1]) == row[f"{f}_prob"]
+            assert fam[f][2] == row[f"{f}_path"]
+        assert r.path == row[f"{r.decided_by}_path"]
+    # the unknown-class mug (excluded by the evaluation) is still recognised as one of the library's classes
+    mug = got[rows[0]["frame_id"]][3]
+    assert mug.recognised and mug.label in rec.class_names
+    assert set(rec.last_timing) == {"describe", "features", "models", "decision", "total"}
+
+
+def test_bad_frames_give_reasons(frames, rec):
+    f = next(iter(frames.values()))
+    rgb, depth, labels = f.rgb, f.depth_m, f.labels
+    # shapes that disagree: every instance of the mask gets bad_frame
+    out = rec(rgb[:-1], depth, labels, f.intrinsics)
+    assert [r.instance_id for r in out] == [1, 2, 3] and {r.reason for r in out} == {"bad_frame"}
+    assert "rgb" in out[0].message
+    out = rec(rgb, depth, labels[:, :-2], f.intrinsics)
+    assert {r.reason for r in out} == {"bad_frame"} and len(out) == 3
+    # an unusable mask (float): one frame-level record
+    out = rec(rgb, depth, labels.astype(np.float32), f.intrinsics)
+    assert len(out) == 1 and out[0].instance_id == 0 and out[0].reason == "bad_frame"
+    # no valid depth anywhere
+    out = rec(rgb, np.full_like(depth, np.nan), labels, f.intrinsics)
+    assert [r.reason for r in out] == ["no_valid_depth"] * 3
+    # an empty mask: nothing to recognise; a requested id with no pixel is an empty_mask
+    assert rec(rgb, depth, np.zeros_like(labels), f.intrinsics) == []
+    out = rec(rgb, depth, labels, f.intrinsics, instance_ids=[2, 9])
+    assert out[0].recognised and out[1].reason == "empty_mask" and out[1].label is None
+    # ids > 255 (a 16-bit label image) are instances like any other
+    big = labels.astype(np.uint16) * 300
+    out = rec(rgb, depth, big, f.intrinsics)
+    ref = rec(rgb, depth, labels, f.intrinsics)
+    assert [r.instance_id for r in out] == [300, 600, 900]
+    assert [(r.label, r.probability) for r in out] == [(r.label, r.probability) for r in ref]
+
+
+def test_dead_worker_replaced_and_frame_retried(setup, frames, rec):  # noqa: F811
+    from thor2exp.recognize import Recognizer
+
+    f = next(iter(frames.values()))
+    ref = rec(f.rgb, f.depth_m, f.labels, f.intrinsics)
+    with Recognizer.load(setup["train_run"], rules={"dimensions": str(setup["dims"])}, workers=2) as r2:
+        pids = list(r2.describer._pool._processes)
+        os.kill(pids[0], signal.SIGKILL)
+        time.sleep(0.5)
+        out = r2(f.rgb, f.depth_m, f.labels, f.intrinsics)
+        assert r2.retries == 1
+        assert out == ref  # the retried frame gives the in-process results exactly
+        assert r2.describer._pool is not None and pids[0] not in r2.describer._pool._processes
+
+
+def test_load_errors(setup, tmp_path):  # noqa: F811
+    from thor2exp.errors import ConfigError
+    from thor2exp.recognize import Recognizer
+
+    with pytest.raises(ConfigError, match="no such folder"):
+        Recognizer.load(tmp_path / "nope")
+    with pytest.raises(ConfigError, match="methods"):
+        Recognizer.load(setup["train_run"], method="thor3")
