@@ -116,3 +116,44 @@ def test_load_errors(setup, tmp_path):  # noqa: F811
         Recognizer.load(tmp_path / "nope")
     with pytest.raises(ConfigError, match="methods"):
         Recognizer.load(setup["train_run"], method="thor3")
+
+
+def test_recognize_app_subprocess(setup, frames, rec, tmp_path):  # noqa: F811
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import cv2
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    args = [f"input={setup['scenes']}", f"library={setup['train_run']}", f"rules.dimensions={setup['dims']}"]
+    cmd = [sys.executable, "-c", "from thor2exp.cli import recognize; recognize()"]
+    proc = subprocess.run(cmd + args, capture_output=True, text=True, env=env, cwd=root, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "4 frames, 12/12 objects recognised" in proc.stdout
+    assert "frames" in proc.stderr  # the progress bar
+    (run,) = list((tmp_path / "out" / "recognize_app").glob("*/predictions.jsonl"))
+    lines = [json.loads(s) for s in run.read_text().splitlines()]
+    assert sorted(d["frame_id"] for d in lines) == sorted(frames)
+    for d in lines:
+        f = frames[d["frame_id"]]
+        ref = rec(f.rgb, f.depth_m, f.labels, f.intrinsics)
+        assert [o["label"] for o in d["objects"]] == [r.label for r in ref]
+        assert [o["probability"] for o in d["objects"]] == [r.probability for r in ref]
+        assert [o["true_class"] for o in d["objects"]] == ["red_box", "blue_slab", "mug"]
+        img = cv2.imread(str(run.parent / "images" / (d["frame_id"].replace("/", "_") + ".png")))[..., ::-1]
+        for o in d["objects"]:  # the box colour at the top-left corner of each instance's bounding box
+            ys, xs = np.nonzero(f.labels == o["instance_id"])
+            px = tuple(int(v) for v in img[ys.min(), xs.min()])
+            if o["true_class"] == "mug" or o["label"] == o["true_class"]:
+                # the mug is no library class: always wrong (red); known classes green when right
+                assert px == ((220, 0, 0) if o["true_class"] == "mug" else (0, 200, 0)), (o, px)
+            else:
+                assert px == (220, 0, 0)
+    summ = json.loads((run.parent / "recognize_summary.json").read_text())
+    assert summ["counts"]["frames"] == 4 and summ["counts"]["with_truth"] == 12
+    bad = subprocess.run(cmd + args + ["workres=2"], capture_output=True, text=True, env=env, cwd=root, timeout=120)
+    assert bad.returncode != 0 and "workres" in bad.stderr

@@ -76,3 +76,11 @@ def evaluate(cfg: DictConfig) -> None:
     from thor2exp.eval.app import run_eval
 
     run_eval(cfg, _run_dir())
+
+
+@hydra.main(config_path=CONF_DIR, config_name="recognize_app", version_base="1.3")
+def recognize(cfg: DictConfig) -> None:
+    """thor2-recognize: labels for every frame of a folder with a trained library (docs/recognize.md)."""
+    from thor2exp.recognize_app import run_recognize
+
+    run_recognize(cfg, _run_dir())

@@ -1,0 +1,148 @@
+"""The ``thor2-recognize`` app: a folder of frames in the UW-IS layout × a trained library -> predictions
+(JSON lines, one line per frame) and annotated images (docs/recognize.md).
+
+Per frame every instance of the label image is recognised by :class:`thor2exp.recognize.Recognizer` (no Hydra
+below this file). Annotated images: a box per instance, green when the label equals the ground truth, red when
+it does not, yellow when the frame names no ground-truth class for it, grey for an instance that was not
+recognised (with its reason), as the paper's Fig. 4.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .config import to_plain
+from .errors import ConfigError, require_keys
+from .runinfo import atomic_write_text, write_run_info
+
+__all__ = ["run_recognize", "annotate"]
+
+_KEYS = ("input", "library", "method", "fusion", "layer_source", "rules", "workers", "colornet_dir", "dataset",
+         "images", "max_frames", "progress", "hydra")
+
+#: RGB colours of the boxes (drawn on the RGB image)
+_COLOURS = {"correct": (0, 200, 0), "wrong": (220, 0, 0), "no_truth": (230, 200, 0), "not_recognised": (150, 150, 150)}
+
+
+def annotate(rgb: np.ndarray, labels: np.ndarray, recs: list[Any], truth: Mapping[int, str]) -> np.ndarray:
+    """A copy of ``rgb`` with a box and the predicted name (or the reason) per recognition."""
+    import cv2
+
+    img = np.ascontiguousarray(rgb).copy()
+    for r in recs:
+        ys, xs = np.nonzero(labels == r.instance_id)
+        if not len(xs):
+            continue
+        if not r.recognised:
+            kind, text = "not_recognised", str(r.reason)
+        elif r.instance_id in truth:
+            kind, text = ("correct" if truth[r.instance_id] == r.label else "wrong"), r.label
+        else:
+            kind, text = "no_truth", r.label
+        col = _COLOURS[kind]
+        x0, y0, x1, y1 = int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())
+        cv2.rectangle(img, (x0, y0), (x1, y1), col, 2)
+        if r.recognised:
+            text = f"{text} {r.probability:.2f}"
+        cv2.putText(img, text, (x0, max(y0 - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA)
+    return img
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise OSError(f"{path}: PNG encoding failed")
+    path.write_bytes(buf.tobytes())
+
+
+def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
+    """Recognise every frame of ``input``; write ``predictions.jsonl``, ``images/`` and ``recognize_summary.json``."""
+    from tqdm.auto import tqdm
+
+    from .data.frames import build_reader
+    from .recognize import Recognizer
+
+    t0 = time.perf_counter()
+    c = dict(to_plain(cfg) or {})
+    c.pop("hydra", None)
+    require_keys(c, _KEYS, "recognize_app")
+    for key in ("input", "library"):
+        if c.get(key) in (None, "", "???"):
+            raise ConfigError(f"recognize_app.{key}: required (e.g. {key}=...)")
+    if not Path(c["input"]).is_dir():
+        raise ConfigError(f"input={c['input']}: no such folder (frames in the UW-IS layout, <video>/images/)")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_run_info(run_dir, c)
+    reader = build_reader({"_target_": "uwis", **dict(c.get("dataset") or {}), "root": str(c["input"])})
+    fids = list(reader.frame_ids())
+    if c.get("max_frames") is not None:
+        fids = fids[:int(c["max_frames"])]
+    if not fids:
+        raise ConfigError(f"input={c['input']}: no frames found (expected <video>/images/<id>_rgb.png ...)")
+    counts: dict[str, int] = {"frames": 0, "objects": 0, "recognised": 0, "correct": 0, "with_truth": 0}
+    reasons: dict[str, int] = {}
+    img_dir = run_dir / "images"
+    pred_path = run_dir / "predictions.jsonl"
+    interrupted = False
+    stage_sum = {}
+    with Recognizer.load(c["library"], method=str(c.get("method", "thor2")), workers=int(c.get("workers", 1)),
+                         fusion=str(c.get("fusion", "final")), layer_source=str(c.get("layer_source", "view")),
+                         rules=c.get("rules"), colornet_dir=c.get("colornet_dir")) as rec, \
+            open(pred_path, "w") as out:
+        bar = tqdm(fids, desc="frames", unit="frame", disable=not bool(c.get("progress", True)))
+        try:
+            for fid in bar:
+                frame = reader.load(fid)
+                recs = rec(frame.rgb, frame.depth_m, frame.labels, frame.intrinsics)
+                for k, v in rec.last_timing.items():
+                    stage_sum[k] = stage_sum.get(k, 0.0) + v
+                truth = {int(k): str(v) for k, v in frame.instances.items()}
+                objs = []
+                for r in recs:
+                    d = r.to_dict()
+                    d["true_class"] = truth.get(r.instance_id)
+                    objs.append(d)
+                    counts["objects"] += 1
+                    if r.recognised:
+                        counts["recognised"] += 1
+                        if r.instance_id in truth:
+                            counts["with_truth"] += 1
+                            counts["correct"] += int(truth[r.instance_id] == r.label)
+                    else:
+                        reasons[str(r.reason)] = reasons.get(str(r.reason), 0) + 1
+                out.write(json.dumps({"frame_id": fid, "tags": to_plain(dict(frame.tags)), "objects": objs},
+                                     sort_keys=True, default=str) + "\n")
+                out.flush()
+                if bool(c.get("images", True)):
+                    _write_png(img_dir / (fid.replace("/", "_") + ".png"),
+                               annotate(frame.rgb, frame.labels, recs, truth))
+                counts["frames"] += 1
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            bar.close()
+    n = max(counts["frames"], 1)
+    summary = {"input": str(c["input"]), "library": str(c["library"]), "method": c.get("method", "thor2"),
+               "counts": counts, "not_recognised": dict(sorted(reasons.items())), "interrupted": interrupted,
+               "accuracy": (counts["correct"] / counts["with_truth"]) if counts["with_truth"] else None,
+               "mean_ms_per_frame": {k: round(1000 * v / n, 3) for k, v in sorted(stage_sum.items())},
+               "files": {"predictions": str(pred_path), "images": str(img_dir) if c.get("images", True) else None},
+               "seconds": round(time.perf_counter() - t0, 3)}
+    atomic_write_text(run_dir / "recognize_summary.json", json.dumps(summary, indent=2, sort_keys=True))
+    acc = "n/a" if summary["accuracy"] is None else f"{100 * summary['accuracy']:.1f} %"
+    print(f"thor2-recognize: {counts['frames']} frames, {counts['recognised']}/{counts['objects']} objects "
+          f"recognised, accuracy against ground truth {acc}; not recognised: {reasons or 'none'}"
+          + (" (interrupted)" if interrupted else ""), flush=True)
+    if interrupted:
+        raise KeyboardInterrupt(f"thor2-recognize was interrupted after {counts['frames']} frames; "
+                                f"{pred_path} holds them")
+    return summary
