@@ -1,0 +1,132 @@
+"""Recognition for a robot: frame in -> labels out, end to end (``thor2exp.recognize.Recognizer``).
+
+A synthetic 1280 x 720 frame with six objects (``thor2exp.geometry.testing.demo_frame``, 0.5 mm depth noise),
+described by a warm :class:`~thor2exp.describer.FrameDescriber` with 2 worker processes (the 2 cores), then
+THOR2 (M1 + M2, A17 fusion) with THOR's rule step: real :class:`~thor2exp.models.mlp.ThorMLP` models (THOR's
+architecture, random weights; the speed does not depend on the weights) for every family × view set × L = 1..7
+at the real input sizes (M1 7 × 1024, M2 7 × (1024 + n_c · 31)), 17 classes, torch on 1 thread (a few rows
+per call: a second torch thread only adds synchronisation, ~100x slower per call on a loaded machine).
+
+* ``median_recognize_frame_ms`` (target <= 60 ms) and ``p95_recognize_frame_ms``: wall time of one
+  ``recognizer(rgb, depth, labels, K)`` call;
+* the stage breakdown of those calls (medians): ``describe`` (clouds + descriptors + view facts, in the workers),
+  ``features`` (X_L rows), ``models`` (the forward passes), ``decision`` (the rule step and the fusion);
+* the describe stage split into ``clouds`` and ``descriptors`` (+ view facts), timed in one process, one thread,
+  on the same six objects (the workers do the same work, two objects at a time).
+
+The colour network is the small test network (``thor2exp.color.testing.small_network``), so n_c is smaller
+than the default network's; M2's forward pass is then slightly cheaper than with the paper's network.
+``python benchmarks/run.py recognize [--quick]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import statistics
+import tempfile
+import time
+
+import numpy as np
+
+from benchmarks._util import result
+
+CLASSES = tuple(f"class_{i:02d}" for i in range(17))
+
+
+class _Library:
+    """A Predictor over real ThorMLPs (random weights, eval mode), one per (family, set, L)."""
+
+    class_names = CLASSES
+    max_layers = 7
+
+    def __init__(self, n_c: int):
+        import torch
+
+        from thor2exp.models.mlp import ThorMLP
+
+        self.dims = {"m1": 1024, "m2": 1024 + n_c * 31}
+        self.models = {}
+        for f, d in self.dims.items():
+            for s in ("front", "side", "top"):
+                for L in range(1, 8):
+                    m = ThorMLP(L * d, len(CLASSES), seed=L)
+                    m.eval()
+                    self.models[(f, s, L)] = m
+        self.torch = torch
+
+    def per_layer_dim(self, family):
+        return self.dims[family]
+
+    def has(self, family, view_set, layers):
+        return (family, view_set, layers) in self.models
+
+    def predict(self, family, view_set, layers, x):
+        with self.torch.inference_mode():
+            return self.models[(family, view_set, layers)].predict_proba(self.torch.from_numpy(
+                np.ascontiguousarray(x, dtype=np.float32))).numpy()
+
+
+def _pct(xs, q):
+    return float(np.percentile(np.asarray(xs), q))
+
+
+def run(quick: bool = False) -> list[dict]:
+    import torch
+
+    torch.set_num_threads(1)  # 6 rows per model call: one thread (2 threads cost ~100x more on a loaded machine)
+    from thor2exp.camera import Intrinsics
+    from thor2exp.color.testing import small_network
+    from thor2exp.describe import DescribeParams, describe_cloud
+    from thor2exp.describer import FrameDescriber
+    from thor2exp.eval.evaluate import EvalParams
+    from thor2exp.geometry import instance_boxes, object_cloud
+    from thor2exp.geometry.testing import demo_frame
+    from thor2exp.recognize import Recognizer
+
+    rep = 10 if quick else 60
+    K = Intrinsics.uwis()
+    rgb, depth, labels, _ = demo_frame(0, K, noise_m=0.0005)
+    with tempfile.TemporaryDirectory() as tmp:
+        palette = small_network(tmp)
+    params = DescribeParams()
+    lib = _Library(int(palette.n_regions))
+    possible = np.random.default_rng(0).random((len(CLASSES), 8)) < 0.5
+    rows: list[dict] = []
+    with Recognizer(FrameDescriber(params, palette, workers=2), lib, EvalParams(methods=("thor2",)),
+                    possible) as rec:
+        for _ in range(3):
+            out = rec(rgb, depth, labels, K)
+        n_ok = sum(r.recognised for r in out)
+        walls, stages = [], {k: [] for k in ("describe", "features", "models", "decision")}
+        for _ in range(rep):
+            t0 = time.perf_counter()
+            rec(rgb, depth, labels, K)
+            walls.append(time.perf_counter() - t0)
+            for k in stages:
+                stages[k].append(rec.last_timing[k])
+    med = statistics.median(walls) * 1e3
+    rows.append(result("median_recognize_frame_ms", med, "ms", "<= 60 ms", med <= 60, objects=len(out),
+                       recognised=n_ok, repeats=rep, note="1280x720, 6 objects, FrameDescriber 2 workers, THOR2"))
+    rows.append(result("p95_recognize_frame_ms", _pct(walls, 95) * 1e3, "ms"))
+    for k, v in stages.items():
+        rows.append(result(f"median_stage_{k}_ms", statistics.median(v) * 1e3, "ms"))
+    # the describe stage split, in one process (one thread): clouds, then descriptors + view facts
+    boxes = instance_boxes(labels)
+    tc, td = [], []
+    for _ in range(max(3, rep // 6)):
+        t0 = time.perf_counter()
+        clouds = [object_cloud(rgb, depth, labels, k, K, params.cloud, box=boxes[k]) for k in sorted(boxes)]
+        t1 = time.perf_counter()
+        for c in clouds:
+            describe_cloud(c, params, palette)
+        td.append(time.perf_counter() - t1)
+        tc.append(t1 - t0)
+    rows.append(result("median_stage_clouds_one_process_ms", statistics.median(tc) * 1e3, "ms",
+                       note="6 objects, one thread (the workers share this 2-ways)"))
+    rows.append(result("median_stage_descriptors_one_process_ms", statistics.median(td) * 1e3, "ms",
+                       note="TOPS + TOPS2 + view facts of 6 objects, one thread"))
+    return rows
