@@ -157,3 +157,27 @@ def test_recognize_app_subprocess(setup, frames, rec, tmp_path):  # noqa: F811
     assert summ["counts"]["frames"] == 4 and summ["counts"]["with_truth"] == 12
     bad = subprocess.run(cmd + args + ["workres=2"], capture_output=True, text=True, env=env, cwd=root, timeout=120)
     assert bad.returncode != 0 and "workres" in bad.stderr
+
+
+def test_bundled_library_needs_no_training_cache(setup, frames, rec, tmp_path):  # noqa: F811
+    import json
+    import shutil
+
+    from thor2exp.errors import ConfigError
+    from thor2exp.recognize import Recognizer, bundle_library
+
+    lib = tmp_path / "lib"
+    shutil.copytree(setup["lib"], lib)
+    bundle_library(lib)
+    assert (lib / "describe.json").is_file() and len(list((lib / "colornet").iterdir())) == 1
+    broken = tmp_path / "broken"
+    shutil.copytree(setup["lib"], broken)
+    for p in [*lib.rglob("model.json"), *broken.rglob("model.json")]:  # as on a robot: no training cache
+        info = json.loads(p.read_text())
+        info["cache_path"] = str(tmp_path / "gone" / "frames" / "x")
+        p.write_text(json.dumps(info))
+    with pytest.raises(ConfigError, match="bundle_library"):
+        Recognizer.load(broken, rules={"dimensions": str(setup["dims"])})
+    f = next(iter(frames.values()))
+    with Recognizer.load(lib, rules={"dimensions": str(setup["dims"])}) as r2:
+        assert r2(f.rgb, f.depth_m, f.labels, f.intrinsics) == rec(f.rgb, f.depth_m, f.labels, f.intrinsics)
