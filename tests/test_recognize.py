@@ -181,3 +181,26 @@ def test_bundled_library_needs_no_training_cache(setup, frames, rec, tmp_path): 
     f = next(iter(frames.values()))
     with Recognizer.load(lib, rules={"dimensions": str(setup["dims"])}) as r2:
         assert r2(f.rgb, f.depth_m, f.labels, f.intrinsics) == rec(f.rgb, f.depth_m, f.labels, f.intrinsics)
+
+
+def test_onnx_export_and_backend(setup, frames, rec, tmp_path):  # noqa: F811
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    import shutil
+
+    from thor2exp.errors import ConfigError
+    from thor2exp.onnx_export import export_onnx
+    from thor2exp.recognize import Recognizer
+
+    lib = tmp_path / "lib"
+    shutil.copytree(setup["lib"], lib)
+    with pytest.raises(ConfigError, match="export_onnx"):
+        Recognizer.load(lib, backend="onnx")
+    files = export_onnx(lib)
+    assert len(files) == 24 and all(p.is_file() for p in files)
+    f = next(iter(frames.values()))
+    ref = rec(f.rgb, f.depth_m, f.labels, f.intrinsics)
+    with Recognizer.load(lib, backend="onnx", rules={"dimensions": str(setup["dims"])}) as r2:
+        got = r2(f.rgb, f.depth_m, f.labels, f.intrinsics)
+    assert [r.label for r in got] == [r.label for r in ref]
+    assert np.allclose([r.probability for r in got], [r.probability for r in ref], atol=1e-5)

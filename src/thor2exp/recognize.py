@@ -195,13 +195,15 @@ class Recognizer:
     def load(cls, path: str | Path, method: str = "thor2", *, workers: int = 1, fusion: str = "final",
              layer_source: str = "view", rules: Mapping[str, Any] | None = None,
              describe: Mapping[str, Any] | None = None, colornet_dir: str | Path | None = None,
-             start_method: str = "spawn") -> "Recognizer":
+             start_method: str = "spawn", backend: str = "torch") -> "Recognizer":
         """A recogniser over ``path`` (a thor2-train run folder or its library folder).
 
         ``method``: thor | m2_only | thor2; ``fusion`` / ``layer_source``: as ``eval.*`` of thor2-eval;
         ``rules``: the ``rules`` config of thor2-eval (default: mode auto); ``describe``: descriptor parameters
         overriding the library's (their ``descriptors`` / ``view`` blocks must give the library's descriptor key);
-        ``colornet_dir``: a folder holding the colour network ``<key>/``; ``workers``: describer processes.
+        ``colornet_dir``: a folder holding the colour network ``<key>/``; ``workers``: describer processes;
+        ``backend``: ``torch`` (the safetensors weights) or ``onnx`` (the ``model.onnx`` files written by
+        :func:`thor2exp.onnx_export.export_onnx`, run by onnxruntime).
         """
         from .data.datamodules import describe_params
         from .describer import FrameDescriber
@@ -212,7 +214,14 @@ class Recognizer:
 
         params = EvalParams(methods=(method,), fusion=fusion, layer_source=layer_source)
         lib = ModelLibrary.load(resolve_library_dir(path))
-        predictor = LibraryPredictor(lib)
+        if backend == "torch":
+            predictor = LibraryPredictor(lib)
+        elif backend == "onnx":
+            from .onnx_export import OnnxPredictor
+
+            predictor = OnnxPredictor(lib)
+        else:
+            raise ConfigError(f"backend={backend!r}: torch or onnx")
         for f in params.families:
             predictor.per_layer_dim(f)  # the library holds the family (the error names it)
         desc, where = (dict(describe), "describe=") if describe is not None else _describe_json(lib, params.families)
