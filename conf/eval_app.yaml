@@ -3,6 +3,7 @@
 #   thor2-eval library=... dataset=scenes dataset.root=outputs/default/scenes ablation=fusion_per_set
 #   thor2-eval -m library=... dataset.root=... ablation=thor,m2_only,thor2      # one run folder per ablation
 defaults:
+  - paths: default
   - dataset: uwis
   - descriptor: default
   - colornet: default

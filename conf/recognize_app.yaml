@@ -2,6 +2,7 @@
 #   thor2-recognize input=/data/uwis library=outputs/train_app/<run>
 #   thor2-recognize input=outputs/default/scenes library=... method=thor workers=2 images=false
 defaults:
+  - paths: default
   - hydra: default
   - _self_
 

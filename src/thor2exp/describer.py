@@ -27,21 +27,27 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 import weakref
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
 from .camera import Intrinsics
-from .describe import (DescribeParams, FrameResult, ObjectDescriptor, describe_frame, describe_window, frame_plan,
-                       frame_result, largest_first, missing_instance)
+from .describe import (DescribeParams, FrameResult, ObjectDescriptor, describe_frame, describe_planned,
+                       describe_window, frame_plan, frame_result, largest_first, missing_instance)
 from .errors import ObjectSkip, Thor2Error
 from .geometry import FrameWindow, object_window
 from .geometry._checks import FrameInputError
 
-__all__ = ["FrameDescriber", "DescriberError"]
+if TYPE_CHECKING:
+    from .data.frames import Frame, FrameReader
+    from .errors import SkipCounter
+
+__all__ = ["FrameDescriber", "DescriberError", "DescribedFrame"]
 
 START_METHODS = ("spawn", "forkserver", "fork")
 
@@ -69,6 +75,12 @@ def _init_worker(params: DescribeParams, palette: Any, barrier: Any) -> None:
     import cv2
 
     cv2.setNumThreads(1)
+    if params.facts.knn_backend == "open3d":
+        # Open3D's KNN runs on every core unless told otherwise (it does not read OMP_NUM_THREADS): two workers
+        # would each spread their KNN over both cores and slow each other down.
+        import open3d as o3d
+
+        o3d.utility.set_max_threads(1)
     _WORKER["params"] = params
     _WORKER["palette"] = palette
     _WORKER["barrier"] = barrier
@@ -93,6 +105,135 @@ def _describe_task(window: FrameWindow, instance_id: int, intrinsics: Intrinsics
 
 
 # -- main side -----------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class DescribedFrame:
+    """One frame of a dataset pass (:meth:`FrameDescriber.describe_reader`): the frame as read and its result.
+
+    ``result`` describes the frame's evaluated instances (``frame.instances``), in id order."""
+
+    frame: "Frame"
+    result: FrameResult
+
+
+_DONE = object()
+
+
+class _ReadAhead:
+    """Frames of ``reader`` loaded on a daemon thread, at most ``depth`` ahead of the consumer, in ``frame_ids``
+    order. Corrupt frames are counted by the reader (``load_or_skip``) and not delivered; any other error is
+    re-raised in the consumer at the place of its frame. :meth:`close` stops the thread early."""
+
+    def __init__(self, reader: "FrameReader", frame_ids: Sequence[str], counter: "SkipCounter | None", depth: int):
+        import queue
+
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+
+        def run() -> None:
+            try:
+                for fid in frame_ids:
+                    if self._stop.is_set():
+                        return
+                    frame = reader.load_or_skip(fid, counter)
+                    if frame is not None and not self._put(frame):
+                        return
+            except BaseException as e:  # delivered to the consumer in order
+                self._put(e)
+                return
+            self._put(_DONE)
+
+        self._thread = threading.Thread(target=run, daemon=True, name="thor2exp-read-ahead")
+        self._thread.start()
+
+    def _put(self, item: Any) -> bool:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def __iter__(self) -> Iterator["Frame"]:
+        while True:
+            item = self._queue.get()
+            if item is _DONE:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+POLICIES = ("auto", "pool", "local")
+
+
+class _Fit:
+    """Exponentially weighted least squares of a frame's wall time on its work (pixels of the objects' boxes)."""
+
+    def __init__(self, decay: float = 0.85):
+        self.decay = decay
+        self.count = 0
+        self.w = self.x = self.y = self.xx = self.xy = 0.0
+
+    def add(self, x: float, y: float) -> None:
+        d = self.decay
+        self.count += 1
+        self.w, self.x, self.y = d * self.w + 1.0, d * self.x + x, d * self.y + y
+        self.xx, self.xy = d * self.xx + x * x, d * self.xy + x * y
+
+    def predict(self, x: float) -> float:
+        mx, my = self.x / self.w, self.y / self.w
+        var = self.xx / self.w - mx * mx
+        if self.count >= 4 and var > 0.01 * mx * mx:
+            b = max((self.xy / self.w - mx * my) / var, 0.0)
+            return max(my + b * (x - mx), 0.0)
+        return my * x / mx if mx > 0 else my  # few or alike frames: time proportional to the work
+
+
+class _ModePolicy:
+    """Which way to describe a frame: on the worker pool or in the calling process.
+
+    ``"pool"`` / ``"local"`` always; ``"auto"`` measures. Frames with fewer than two objects to describe stay in the
+    calling process (nothing to share). Otherwise each mode's wall time per frame is fitted against the frame's work
+    (the pixels of its objects' bounding boxes, known before any object is described): the first frames alternate
+    between the modes until each has two, then every frame takes the mode predicted faster for its work, and every
+    ``probe_every``-th frame the other one, so the choice follows a machine whose load changes. Both modes give the
+    same results bit for bit, so the choice changes the speed only.
+    """
+
+    def __init__(self, policy: str, probe_every: int = 16):
+        self.policy = policy
+        self.probe_every = probe_every
+        self.fits = {"pool": _Fit(), "local": _Fit()}
+        self.frames = 0
+        self.used = {"pool": 0, "local": 0}
+
+    def choose(self, work: int, n_objects: int) -> str:
+        if self.policy != "auto":
+            return self.policy
+        if n_objects < 2:
+            return "local"
+        self.frames += 1
+        pool, local = self.fits["pool"], self.fits["local"]
+        if pool.count < 2 or local.count < 2:
+            return "pool" if pool.count <= local.count else "local"
+        best = "pool" if pool.predict(work) < local.predict(work) else "local"
+        if self.frames % self.probe_every == 0:
+            return "local" if best == "pool" else "pool"
+        return best
+
+    def record(self, mode: str, work: int, seconds: float) -> None:
+        self.used[mode] += 1
+        if self.policy == "auto":
+            self.fits[mode].add(float(work), seconds)
+
+
 def _shutdown(pool: ProcessPoolExecutor) -> None:
     pool.shutdown(wait=True, cancel_futures=True)
 
@@ -120,23 +261,38 @@ class FrameDescriber:
         workers than cores only adds overhead; the objects of one frame are the unit of parallelism.
     start_method:
         ``"spawn"`` (default), ``"forkserver"`` or ``"fork"`` (faster start; unsafe after threads were started).
+    policy:
+        With ``workers > 1``: ``"auto"`` (default) describes each frame on the pool or in the calling process,
+        whichever its measurements predict faster for the frame's size (see below); ``"pool"`` always uses the
+        pool, ``"local"`` never (the pool idles). Results are the same whichever way a frame goes.
+
+    The pool wins when a frame has enough work to share and a core is free for each worker; it loses on small
+    frames (sending the windows and collecting the results costs more than half the frame) and on a machine
+    whose cores are busy with other work, where two workers only queue behind it. ``"auto"`` fits each mode's
+    wall time against the frame's work (the pixels of its objects' bounding boxes), probes the other mode every
+    16th frame, and keeps frames with one object in the calling process. :attr:`mode_counts` tells how many frames
+    went each way.
 
     Use it as a context manager or call :meth:`close`; a describer that is garbage-collected shuts its pool
     down too. Scripts that use ``workers > 1`` with ``spawn`` need the ``if __name__ == "__main__":`` guard.
     """
 
     def __init__(self, params: DescribeParams = DescribeParams(), palette: Any = None, *, workers: int = 1,
-                 start_method: str = "spawn"):
+                 start_method: str = "spawn", policy: str = "auto"):
         if not isinstance(params, DescribeParams):
             raise FrameInputError(f"params must be a DescribeParams, got {type(params).__name__}")
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise FrameInputError(f"workers={workers!r} must be an integer >= 1")
         if start_method not in START_METHODS:
             raise FrameInputError(f"start_method={start_method!r} must be one of {list(START_METHODS)}")
+        if policy not in POLICIES:
+            raise FrameInputError(f"policy={policy!r} must be one of {list(POLICIES)}")
         self.params = params
         self.palette = palette
         self.workers = workers
         self.start_method = start_method
+        self.policy = policy
+        self._policy = _ModePolicy(policy if workers > 1 else "local")
         self._pool: ProcessPoolExecutor | None = None
         self._finalizer: weakref.finalize | None = None
         self._closed = False
@@ -191,7 +347,48 @@ class FrameDescriber:
             raise DescriberError("this FrameDescriber is closed; create a new one")
         if self.workers == 1:
             return describe_frame(rgb, depth_m, labels, intrinsics, self.params, self.palette, instance_ids)
+        t0 = time.perf_counter()
         rgb, depth_m, labels, boxes, ids = frame_plan(rgb, depth_m, labels, intrinsics, instance_ids)
+        work = sum((b[1] - b[0]) * (b[3] - b[2]) for k, b in boxes.items() if k in set(ids))
+        mode = self._policy.choose(work, sum(k in boxes for k in ids))
+        if mode == "local":
+            res = describe_planned(rgb, depth_m, labels, intrinsics, boxes, ids, self.params, self.palette)
+        else:
+            res = self._describe_on_pool(rgb, depth_m, labels, intrinsics, boxes, ids)
+        self._policy.record(mode, work, time.perf_counter() - t0)
+        return res
+
+    def describe_reader(self, reader: "FrameReader", frame_ids: Sequence[str] | None = None,
+                        counter: "SkipCounter | None" = None, read_ahead: int = 2) -> Iterator[DescribedFrame]:
+        """A dataset pass: every frame of ``reader`` read and described, the reading of the next frames overlapped
+        with the describing of the current one (a thread reads up to ``read_ahead`` frames ahead; decoding PNGs
+        releases the GIL).
+
+        Yields a :class:`DescribedFrame` per decodable frame, in ``frame_ids`` order (default: all of the reader's),
+        describing the frame's evaluated instances (``frame.instances``; ignored classes are not described). Like
+        :meth:`~thor2exp.data.frames.FrameReader.frames`, corrupt frames and the frames' per-object skips are counted
+        in ``counter`` (default: ``reader.skips``) and a strict reader raises; the skips of the describing step are
+        in each ``result.skipped``. Results are those of ``describe_frame`` on each frame. Leaving the loop early
+        stops the reading thread.
+        """
+        if isinstance(read_ahead, bool) or not isinstance(read_ahead, int) or read_ahead < 1:
+            raise FrameInputError(f"read_ahead={read_ahead!r} must be an integer >= 1")
+        ids = reader.frame_ids() if frame_ids is None else list(frame_ids)
+        ahead = _ReadAhead(reader, ids, counter, read_ahead)
+        try:
+            for frame in ahead:
+                res = self.describe(frame.rgb, frame.depth_m, frame.labels, frame.intrinsics, sorted(frame.instances))
+                yield DescribedFrame(frame, res)
+        finally:
+            ahead.close()
+
+    @property
+    def mode_counts(self) -> dict[str, int]:
+        """Frames described so far on the pool (``"pool"``) and in the calling process (``"local"``)."""
+        return dict(self._policy.used)
+
+    def _describe_on_pool(self, rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
+                          boxes: dict[int, tuple[int, int, int, int]], ids: list[int]) -> FrameResult:
         if self._pool is None:
             self._start()
         pool = self._pool

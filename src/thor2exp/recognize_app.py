@@ -18,11 +18,12 @@ import numpy as np
 
 from .config import to_plain
 from .errors import ConfigError, require_keys
+from .interrupt import Interrupted
 from .runinfo import atomic_write_text, write_run_info
 
 __all__ = ["run_recognize", "annotate"]
 
-_KEYS = ("input", "library", "method", "fusion", "layer_source", "rules", "workers", "colornet_dir", "dataset",
+_KEYS = ("paths", "input", "library", "method", "fusion", "layer_source", "rules", "workers", "colornet_dir", "dataset",
          "images", "max_frames", "progress", "hydra")
 
 #: RGB colours of the boxes (drawn on the RGB image)
@@ -73,6 +74,7 @@ def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     c = dict(to_plain(cfg) or {})
     c.pop("hydra", None)
+    c.pop("paths", None)
     require_keys(c, _KEYS, "recognize_app")
     for key in ("input", "library"):
         if c.get(key) in (None, "", "???"):
@@ -92,7 +94,7 @@ def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     reasons: dict[str, int] = {}
     img_dir = run_dir / "images"
     pred_path = run_dir / "predictions.jsonl"
-    interrupted = False
+    interrupted, stop = False, None
     stage_sum = {}
     with Recognizer.load(c["library"], method=str(c.get("method", "thor2")), workers=int(c.get("workers", 1)),
                          fusion=str(c.get("fusion", "final")), layer_source=str(c.get("layer_source", "view")),
@@ -126,8 +128,8 @@ def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                     _write_png(img_dir / (fid.replace("/", "_") + ".png"),
                                annotate(frame.rgb, frame.labels, recs, truth))
                 counts["frames"] += 1
-        except KeyboardInterrupt:
-            interrupted = True
+        except (KeyboardInterrupt, Interrupted) as e:
+            interrupted, stop = True, e
         finally:
             bar.close()
     n = max(counts["frames"], 1)
@@ -143,6 +145,5 @@ def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
           f"recognised, accuracy against ground truth {acc}; not recognised: {reasons or 'none'}"
           + (" (interrupted)" if interrupted else ""), flush=True)
     if interrupted:
-        raise KeyboardInterrupt(f"thor2-recognize was interrupted after {counts['frames']} frames; "
-                                f"{pred_path} holds them")
+        raise stop  # type: ignore[misc]
     return summary

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError, DegenerateFlow
-from ._fast import col_max, col_min
+from ._fast import col_max, col_min, segment_diff_last, segment_gradient
 
 __all__ = [
     "FactsParams",
@@ -385,18 +385,24 @@ def _face_curvature(pts: np.ndarray, radius: float, compat: bool) -> np.ndarray:
 
     n = len(pts)
     pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray")  # i < j, |pi - pj| <= r (scipy KDTree ball)
-    owner = np.concatenate([np.arange(n), pairs[:, 0], pairs[:, 1]])
-    other = np.concatenate([np.arange(n), pairs[:, 1], pairs[:, 0]])
-    order = np.lexsort((other, owner))  # each neighbourhood in ascending index order, as the ball query
-    owner, other = owner[order], other[order]
+    # Each neighbourhood is summed in ascending index order (as the ball query lists it). ``bincount`` adds its
+    # weights in array order, so it suffices that every point's entries appear in ascending order of the other
+    # point; entries of different points may interleave. With the pairs sorted by (i, j): the (owner j, other i)
+    # entries list, for each j, its smaller neighbours ascending; then the point itself; then the (owner i,
+    # other j) entries its larger neighbours ascending. One sort of the n * i + j keys instead of a lexsort of
+    # both directions (~5x faster, the same sums bit for bit).
+    key = np.sort(pairs[:, 0].astype(np.int64) * n + pairs[:, 1])
+    lo, hi = np.divmod(key, n)
+    ar = np.arange(n, dtype=np.int64)
+    owner = np.concatenate([hi, ar, lo])
+    other = np.concatenate([lo, ar, hi])
     lens = np.bincount(owner, minlength=n)
-    q = pts[other]
-    mean = np.stack([np.bincount(owner, q[:, i], n) for i in range(3)], axis=1) / lens[:, None]
-    d = q - mean[owner]
+    cols = [np.ascontiguousarray(pts[:, i])[other] for i in range(3)]
+    d = [c - (np.bincount(owner, c, n) / lens)[owner] for c in cols]
     cov = np.zeros((n, 3, 3))
     for i in range(3):
         for j in range(i, 3):
-            s = np.bincount(owner, d[:, i] * d[:, j], n)
+            s = np.bincount(owner, d[i] * d[j], n)
             cov[:, i, j] = s
             cov[:, j, i] = s
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -429,30 +435,39 @@ def _line_gradients(pts: np.ndarray, keys: np.ndarray, curv: np.ndarray, u_axis:
     order = np.argsort(keys, kind="stable")  # groups of equal rounded coordinate, array order inside
     ks = keys[order]
     bounds = np.flatnonzero(np.diff(ks) != 0) + 1
-    for grp in np.split(order, bounds):
+    if compat:
+        # Every line of >= 2 points in one vectorised pass: segment_gradient is np.gradient per line and
+        # segment_diff_last the Δ with its last value repeated, bit for bit (~3.5x faster than the loop below).
+        starts = np.concatenate([[0], bounds]).astype(np.int64)
+        lens = np.diff(np.append(starts, len(order)))
+        keep = lens >= 2
+        idx = order[np.repeat(keep, lens)]
+        if len(idx):
+            seg = np.cumsum(lens[keep]) - lens[keep]
+            u, w = pts[idx, u_axis], pts[idx, w_axis]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                g[idx] = segment_gradient(curv[idx], u, seg) * (segment_diff_last(u, seg) / segment_diff_last(w, seg))
+        return g
+    for grp in np.split(order, bounds):  # compat=False: each line sorted by u, equal u merged
         if len(grp) < 2:
             continue
         u, w, c = pts[grp, u_axis], pts[grp, w_axis], curv[grp]
-        if not compat:
-            su = np.argsort(u, kind="stable")
-            u, w, c = u[su], w[su], c[su]
-            uu, inv = np.unique(u, return_inverse=True)
-            if len(uu) < 2:
-                continue
-            cnt = np.bincount(inv)
-            c_m = np.bincount(inv, c) / cnt
-            w_m = np.bincount(inv, w) / cnt
-            u, w, c = uu, w_m, c_m
+        su = np.argsort(u, kind="stable")
+        u, w, c = u[su], w[su], c[su]
+        uu, inv = np.unique(u, return_inverse=True)
+        if len(uu) < 2:
+            continue
+        cnt = np.bincount(inv)
+        c_m = np.bincount(inv, c) / cnt
+        w_m = np.bincount(inv, w) / cnt
+        u, w, c = uu, w_m, c_m
         du = np.diff(u)
         du = np.append(du, du[-1])
         dw = np.diff(w)
         dw = np.append(dw, dw[-1])
         with np.errstate(invalid="ignore", divide="ignore"):
             val = np.gradient(c, u) * (du / dw)
-        if compat:
-            g[grp] = val
-        else:
-            g[grp[su]] = val[inv]
+        g[grp[su]] = val[inv]
     return g
 
 
