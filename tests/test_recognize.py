@@ -157,6 +157,12 @@ def test_recognize_app_subprocess(setup, frames, rec, tmp_path):  # noqa: F811
     assert summ["counts"]["frames"] == 4 and summ["counts"]["with_truth"] == 12
     bad = subprocess.run(cmd + args + ["workres=2"], capture_output=True, text=True, env=env, cwd=root, timeout=120)
     assert bad.returncode != 0 and "workres" in bad.stderr
+    # a Hydra sweep: one run folder per job
+    multi = subprocess.run(cmd + ["-m", *args, "method=thor,thor2", "images=false", "max_frames=1", "progress=false"],
+                           capture_output=True, text=True, env=env, cwd=root, timeout=300)
+    assert multi.returncode == 0, multi.stderr[-2000:]
+    sums = sorted((tmp_path / "out" / "recognize_app_multirun").glob("*/*/recognize_summary.json"))
+    assert [json.loads(p.read_text())["method"] for p in sums] == ["thor", "thor2"]
 
 
 def test_bundled_library_needs_no_training_cache(setup, frames, rec, tmp_path):  # noqa: F811
