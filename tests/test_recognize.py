@@ -210,3 +210,37 @@ def test_onnx_export_and_backend(setup, frames, rec, tmp_path):  # noqa: F811
         got = r2(f.rgb, f.depth_m, f.labels, f.intrinsics)
     assert [r.label for r in got] == [r.label for r in ref]
     assert np.allclose([r.probability for r in got], [r.probability for r in ref], atol=1e-5)
+
+
+def test_recognize_app_sigint_keeps_written_frames(setup, tmp_path):  # noqa: F811
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from test_eval_app import make_scenes
+
+    root = Path(__file__).resolve().parents[1]
+    scenes = make_scenes(tmp_path / "scenes", videos=(41,), frames=60)
+    env = dict(os.environ, PYTHONPATH=str(root / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-c", "from thor2exp.cli import recognize; recognize()", f"input={scenes}",
+           f"library={setup['train_run']}", f"rules.dimensions={setup['dims']}", "progress=false"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=root)
+    pred = None
+    t0 = time.time()
+    while time.time() - t0 < 240:
+        found = list((tmp_path / "out" / "recognize_app").glob("*/predictions.jsonl"))
+        if found and found[0].read_text().count("\n") >= 2:
+            pred = found[0]
+            break
+        time.sleep(0.2)
+    assert pred is not None, "no frame was written"
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "stopped by SIGINT" in err
+    lines = pred.read_text().splitlines()
+    assert 2 <= len(lines) < 60 and all(json.loads(s)["objects"] for s in lines)
+    summ = json.loads((pred.parent / "recognize_summary.json").read_text())
+    assert summ["interrupted"] and summ["counts"]["frames"] == len(lines)
