@@ -12,7 +12,7 @@ defaults:
   - ablation: thor2          # conf/ablation/*.yaml: Hydra diffs over this config (thor2 = the defaults)
 
 library: ???               # a thor2-train run folder (its train_summary.json names the library) or the library folder
-cache_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/cache   # the descriptor cache (shared with thor2-prepare / thor2-train)
+cache_dir: ${paths.cache_dir}   # the descriptor cache (shared with thor2-prepare / thor2-train)
 eval:                      # thor2exp.eval.EvalParams
   methods: [thor, m2_only, thor2]   # thor = M1 only; m2_only; thor2 = M1 + M2 fused
   fusion: final            # final (A17: the more confident of the M1 / M2 decisions, tie M1) | per_set | mean
