@@ -30,6 +30,6 @@ fi
 "$VPY" -m pip install -q --upgrade pip
 # torch first, exactly pinned, so nothing later pulls a CUDA build.
 "$VPY" -m pip install -q torch==2.13.0
-"$VPY" -m pip install -q -e '.[dev]'
+"$VPY" -m pip install -q -e '.[dev,onnx]'
 echo "$want" > "$stamp"
 echo "[setup] done"

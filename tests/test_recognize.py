@@ -190,8 +190,6 @@ def test_bundled_library_needs_no_training_cache(setup, frames, rec, tmp_path): 
 
 
 def test_onnx_export_and_backend(setup, frames, rec, tmp_path):  # noqa: F811
-    pytest.importorskip("onnxruntime")
-    pytest.importorskip("onnx")
     import shutil
 
     from thor2exp.errors import ConfigError
