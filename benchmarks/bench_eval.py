@@ -23,7 +23,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from benchmarks._util import result
+from benchmarks.util import result
 
 N_C = 23
 CLASSES = tuple(f"class_{i:02d}" for i in range(17))

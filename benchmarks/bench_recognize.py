@@ -1,6 +1,6 @@
 """Recognition for a robot: frame in -> labels out, end to end (``thor2exp.recognize.Recognizer``).
 
-A synthetic 1280 x 720 frame with six objects (``thor2exp.geometry.testing.demo_frame``, 0.5 mm depth noise),
+A synthetic 1280 x 720 frame with six objects (``thor2exp.testing.geometry.demo_frame``, 0.5 mm depth noise),
 described by a warm :class:`~thor2exp.describer.FrameDescriber` with 2 worker processes (the 2 cores), then
 THOR2 (M1 + M2, A17 fusion) with THOR's rule step: real :class:`~thor2exp.models.mlp.ThorMLP` models (THOR's
 architecture, random weights; the speed does not depend on the weights) for every family × view set × L = 1..7
@@ -14,7 +14,7 @@ per call: a second torch thread only adds synchronisation, ~100x slower per call
 * the describe stage split into ``clouds`` and ``descriptors`` (+ view facts), timed in one process, one thread,
   on the same six objects (the workers do the same work, two objects at a time).
 
-The colour network is the small test network (``thor2exp.color.testing.small_network``), so n_c is smaller
+The colour network is the small test network (``thor2exp.testing.color.small_network``), so n_c is smaller
 than the default network's; M2's forward pass is then slightly cheaper than with the paper's network.
 ``python benchmarks/run.py recognize [--quick]``.
 """
@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from benchmarks._util import result
+from benchmarks.util import result
 
 CLASSES = tuple(f"class_{i:02d}" for i in range(17))
 
@@ -79,12 +79,12 @@ def run(quick: bool = False) -> list[dict]:
 
     torch.set_num_threads(1)  # 6 rows per model call: one thread (2 threads cost ~100x more on a loaded machine)
     from thor2exp.camera import Intrinsics
-    from thor2exp.color.testing import small_network
+    from thor2exp.testing.color import small_network
     from thor2exp.describe import DescribeParams, describe_cloud
     from thor2exp.describer import FrameDescriber
     from thor2exp.eval.evaluate import EvalParams
     from thor2exp.geometry import instance_boxes, object_cloud
-    from thor2exp.geometry.testing import demo_frame
+    from thor2exp.testing.geometry import demo_frame
     from thor2exp.recognize import Recognizer
 
     rep = 10 if quick else 60

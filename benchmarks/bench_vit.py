@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._util import median_time, result
+from benchmarks.util import median_time, result
 
 
 def _vit_rows(quick: bool) -> list[dict]:

@@ -158,12 +158,12 @@ class FrameCropStage(_Lazy):
 
     def __init__(self, dataset: Mapping[str, Any], crops: CropParams, strict: bool = False,
                  frames_per_unit: int | None = 64):
-        from .stages import _plain
+        from .stages import plain_values
 
         if frames_per_unit is not None and (isinstance(frames_per_unit, bool) or not isinstance(frames_per_unit, int)
                                             or frames_per_unit < 1):
             raise ConfigError(f"frames_per_unit={frames_per_unit!r}: a positive integer or null")
-        self.dataset = _plain(dict(to_plain(dataset)))
+        self.dataset = plain_values(dict(to_plain(dataset)))
         self.crops, self.strict, self.frames_per_unit = crops, bool(strict), frames_per_unit
 
     def reader(self):
@@ -198,7 +198,7 @@ class FrameCropStage(_Lazy):
 
     def compute(self, unit: str) -> UnitResult:
         from .frames import FrameDecodeError, record_skips
-        from .stages import _plain
+        from .stages import plain_values
 
         try:
             group, fids = self._units()[unit]
@@ -224,7 +224,7 @@ class FrameCropStage(_Lazy):
                                  "file": str(e.path)})
                 continue
             skips.merge(local)
-            tags = _plain(dict(frame.tags))
+            tags = plain_values(dict(frame.tags))
             for skip in frame.skipped:
                 excluded.append({"frame_id": fid, "instance_id": skip.context.get("instance"),
                                  "class_name": skip.context.get("name"), "reason": skip.reason, "count": 1,

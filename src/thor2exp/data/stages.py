@@ -296,7 +296,7 @@ class FrameDescriptorStage(_LazyStage):
             raise ConfigError(f"frames_per_unit={frames_per_unit!r}: must be a positive integer or null (one unit "
                               f"per video / sequence)")
         self.frames_per_unit = frames_per_unit
-        self.dataset = _plain(dict(dataset))
+        self.dataset = plain_values(dict(dataset))
         self.describe = describe
         self.colornet = colornet
         self.colornet_dir = None if colornet_dir is None else str(colornet_dir)
@@ -387,7 +387,7 @@ class FrameDescriptorStage(_LazyStage):
                                  "count": local.total, "message": local.examples.get("corrupt_input", ""),
                                  "tags": {"dataset": reader.dataset}, "file": bad_file or frame_file(fid)})
                 continue
-            tags = _plain(dict(frame.tags))
+            tags = plain_values(dict(frame.tags))
             for skip in frame.skipped:  # empty masks, unknown classes (already counted by load_or_skip)
                 excluded.append({"frame_id": fid, "instance_id": skip.context.get("instance"),
                                  "class_name": skip.context.get("name"), "reason": skip.reason, "count": 1,
@@ -453,7 +453,7 @@ def resolved_dataset_config(dataset: Mapping[str, Any], reader: Any = None) -> d
 
     from .frames import READER_TARGETS
 
-    cfg = dict(_plain(dict(dataset)))
+    cfg = dict(plain_values(dict(dataset)))
     target = cfg.pop("_target_", None)
     by_path = {v.replace(":", "."): v for v in READER_TARGETS.values()}
     spec = READER_TARGETS.get(target) or by_path.get(target)
@@ -467,7 +467,7 @@ def resolved_dataset_config(dataset: Mapping[str, Any], reader: Any = None) -> d
         if k in ("root", "strict"):
             continue
         default = params.get(k, inspect.Parameter.empty)
-        v = cfg.get(k, None if default is inspect.Parameter.empty else _plain(default))
+        v = cfg.get(k, None if default is inspect.Parameter.empty else plain_values(default))
         if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
             v = float(v)
         out[k] = _file_digest(v) if k in _FILE_KEYS and v is not None else v
@@ -542,13 +542,13 @@ def strict_violations(stage: Any, entry_path: str | Path) -> list[dict[str, Any]
 _COND_KEYS = ("environment", "light", "occlusion", "camera", "category")
 
 
-def _plain(obj: Any) -> Any:
+def plain_values(obj: Any) -> Any:
     """Config or record values -> JSON-ready builtins (OmegaConf containers, numpy scalars, paths)."""
     obj = to_plain(obj)
     if isinstance(obj, Mapping):
-        return {str(k): _plain(v) for k, v in obj.items()}
+        return {str(k): plain_values(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
+        return [plain_values(v) for v in obj]
     if isinstance(obj, (np.integer, np.floating, np.bool_)):
         return obj.item()
     if isinstance(obj, Path):
