@@ -53,6 +53,21 @@ def main(cfg: DictConfig) -> None:
     run_main(cfg, _run_dir())
 
 
+@hydra.main(config_path=CONF_DIR, config_name="run", version_base="1.3")
+def run(cfg: DictConfig) -> None:
+    """The composed pipeline: colour network -> views -> descriptors -> library -> evaluation (thor2-run)."""
+    from thor2exp.pipeline import run_pipeline
+
+    run_pipeline(cfg, _run_dir())
+
+
+def aggregate() -> None:
+    """A sweep's run folders -> the paper-style tables (thor2-aggregate SWEEP_DIR). Plain argparse, not Hydra."""
+    from thor2exp.aggregate import main as aggregate_main
+
+    raise SystemExit(aggregate_main())
+
+
 def cache() -> None:
     """List the descriptor cache's entries or garbage-collect the unreferenced ones (thor2-cache list | gc).
 

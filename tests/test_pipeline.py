@@ -1,0 +1,104 @@
+"""thor2-run: every experiment config composes; the smoke experiment runs end to end, reuses its stages, and the
+same seed twice gives byte-identical metrics.json."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from thor2exp.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
+
+
+def _compose(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("run", overrides=overrides, return_hydra_config=False)
+
+
+def test_the_four_experiments_exist():
+    assert {"demo", "smoke", "uwis_table2", "ocid_table1"} <= set(EXPERIMENTS)
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_every_experiment_composes(name):
+    from omegaconf import OmegaConf
+
+    cfg = _compose([f"experiment={name}", "seed=7"])
+    assert cfg.experiment == name and cfg.seed == 7
+    if name in ("demo", "smoke"):
+        assert cfg.dataset.root.endswith("scenes") and cfg.render_job == "both"
+    plain = OmegaConf.to_container(cfg, resolve=False)
+    assert set(plain) >= {"render", "train", "eval", "dataset", "train_stage", "eval_stage"}
+    if name in ("uwis_table2", "ocid_table1"):
+        assert cfg.render_job == "views" and OmegaConf.is_missing(cfg.dataset, "root")
+        assert cfg.render.objects.source == "manifest"
+
+
+@pytest.mark.parametrize("ablation", ["thor", "m2_only", "fusion_per_set"])
+def test_ablations_compose_over_an_experiment(ablation):
+    cfg = _compose(["experiment=smoke", f"ablation={ablation}"])
+    assert cfg.ablation == ablation and cfg.experiment == "smoke"
+
+
+def _smoke(tmp_path: Path, extra=()) -> list[str]:
+    return ["experiment=smoke", f"data_root={tmp_path / 'data'}", f"cache_dir={tmp_path / 'cache'}", *extra]
+
+
+def test_a_misspelt_key_or_missing_dataset_fails_naming_it(tmp_path):
+    from thor2exp.pipeline import run_pipeline
+
+    with pytest.raises(ConfigError, match="sed"):
+        run_pipeline(_compose(_smoke(tmp_path, ["+sed=1"])), tmp_path / "r")
+    with pytest.raises(ConfigError, match="render_job"):
+        run_pipeline(_compose(_smoke(tmp_path, ["render_job=scenes"])), tmp_path / "r")
+    with pytest.raises(ConfigError, match="dataset.root"):
+        run_pipeline(_compose(["experiment=uwis_table2", f"data_root={tmp_path}", f"cache_dir={tmp_path}",
+                               "render.objects.manifest=x.yaml"]), tmp_path / "r")
+
+
+def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, capsys):
+    from thor2exp.pipeline import run_pipeline
+
+    cfg = _compose(_smoke(tmp_path))
+    first = run_pipeline(cfg, tmp_path / "run1")
+    out = capsys.readouterr().out
+    assert "thor2-run summary: experiment=smoke seed=0" in out
+    assert set(first["accuracy"]) == {"thor", "m2_only", "thor2"}
+    assert first["counts"]["evaluated"] > 0
+    assert all(0.0 <= row["All"] <= 1.0 for row in first["accuracy"].values())
+    # same-shape / different-colour groups of the procedural objects: can (red, blue) and mug (red, blue)
+    assert set(first["shape_groups"]["thor"]) == {"shape:can", "shape:mug", "same_shape_groups"}
+    m1 = (tmp_path / "run1" / "06_eval" / "metrics.json").read_bytes()
+    assert json.loads((tmp_path / "run1" / "run_summary.json").read_text())["seed"] == 0
+    assert first["stages_reused"] == []
+
+    # the same config again: library and evaluation reused, identical metrics
+    second = run_pipeline(cfg, tmp_path / "run2")
+    assert second["stages_reused"] == ["05_train", "06_eval"]
+    assert (tmp_path / "run2" / "06_eval" / "metrics.json").read_bytes() == m1
+
+    # the same seed retrained from scratch (fresh library + evaluation folders, shared descriptor cache):
+    # byte-identical metrics.json
+    cfg3 = _compose(_smoke(tmp_path, [f"data_root={tmp_path / 'data'}"]))
+    import shutil
+
+    shutil.rmtree(tmp_path / "data" / "library")
+    shutil.rmtree(tmp_path / "data" / "eval")
+    third = run_pipeline(cfg3, tmp_path / "run3")
+    assert third["stages_reused"] == []
+    assert (tmp_path / "run3" / "06_eval" / "metrics.json").read_bytes() == m1
+
+    # another seed trains a new library in the same content-keyed folder family, reusing the descriptors
+    fourth = run_pipeline(_compose(_smoke(tmp_path, ["seed=1"])), tmp_path / "run4")
+    assert fourth["library"]["key"] == first["library"]["key"] and fourth["library"]["dir"].endswith("seed1")
+    assert fourth["stages_reused"] == []
+
+
+def test_thor2_run_alone_is_the_demo():
+    assert _compose([]).experiment == "demo"
