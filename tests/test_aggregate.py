@@ -1,0 +1,120 @@
+"""thor2-aggregate: mean ± std over seeds from a sweep's job folders; refuses incomparable runs; a failed or missing
+seed is in the footer. Fabricated job folders (run_summary.json / .hydra/config.yaml, as thor2-run writes them)
+and one real 2-seed smoke multirun (slow)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from thor2exp.aggregate import IncomparableRuns, build_table, collect, main, to_latex, to_markdown
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _job(sweep: Path, num: int, seed: int, ablation: str = "thor2", acc=None, finished=True, **changes):
+    d = sweep / str(num)
+    (d / ".hydra").mkdir(parents=True)
+    (d / ".hydra" / "config.yaml").write_text(yaml.safe_dump({"seed": seed, "ablation": ablation}))
+    if not finished:
+        return d
+    methods = {"thor": ["thor"], "m2_only": ["m2_only"]}.get(ablation, ["thor", "m2_only", "thor2"])
+    acc = acc or {}
+    summary = {"experiment": "smoke", "seed": seed, "ablation": ablation,
+               "dataset": {"target": "thor2exp.data.uwis.UWISReader", "root": "/d/scenes"},
+               "class_names": ["can_blue", "can_red"], "keys": {"m1": {"descriptor_key": "k1"}},
+               "accuracy": {m: {"All": acc.get(m, 0.5), "occlusion=1": acc.get(m, 0.5) / 2} for m in methods},
+               "shape_groups": {m: {"shape:can": {"accuracy": 0.25, "n": 4, "correct": 1},
+                                    "same_shape_groups": {"accuracy": 0.25, "n": 4, "correct": 1}} for m in methods}}
+    summary.update(changes)
+    (d / "run_summary.json").write_text(json.dumps(summary))
+    return d
+
+
+def test_two_seeds_give_mean_and_std(tmp_path, capsys):
+    _job(tmp_path, 0, 1, acc={"thor": 0.6, "m2_only": 0.5, "thor2": 0.7})
+    _job(tmp_path, 1, 2, acc={"thor": 0.8, "m2_only": 0.5, "thor2": 0.9})
+    t = build_table(collect(tmp_path))
+    assert t.seeds == (1, 2) and t.columns[:3] == ("All", "same-shape groups", "occlusion=1")
+    rows = dict(t.rows)
+    mean, std, n = rows["THOR"][0]
+    assert n == 2 and mean == pytest.approx(0.7) and std == pytest.approx(0.1414213562, rel=1e-6)
+    assert rows["M2 only"][0][1] == pytest.approx(0.0)
+    assert [label for label, _ in t.rows] == ["THOR", "M2 only", "THOR2"]
+    md = to_markdown(t)
+    assert "| THOR | 70.0 ± 14.1 |" in md and "| THOR2 | 80.0 ± 14.1 |" in md
+    assert r"\toprule" in to_latex(t) and r"70.0 $\pm$ 14.1" in to_latex(t)
+    assert main([str(tmp_path)]) == 0
+    assert "70.0 ± 14.1" in capsys.readouterr().out
+    for f in ("table.md", "table.csv", "table.tex", "table.png"):
+        assert (tmp_path / f).stat().st_size > 0
+    assert "THOR,All,0.700000,0.141421,2" in (tmp_path / "table.csv").read_text()
+
+
+def test_ablations_are_rows(tmp_path):
+    _job(tmp_path, 0, 1, ablation="thor2")
+    _job(tmp_path, 1, 1, ablation="fusion_per_set")
+    _job(tmp_path, 2, 1, ablation="thor")
+    labels = [label for label, _ in build_table(collect(tmp_path)).rows]
+    assert labels == ["THOR", "THOR", "M2 only", "THOR2", "THOR [fusion_per_set]", "M2 only [fusion_per_set]",
+                      "THOR2 [fusion_per_set]"]
+
+
+@pytest.mark.parametrize("field,value,named", [
+    ("dataset", {"target": "thor2exp.data.ocid.OCIDReader", "root": "/o"}, "dataset"),
+    ("class_names", ["can_blue", "mug_red"], "class list"),
+    ("keys", {"m1": {"descriptor_key": "OTHER"}}, "descriptor / colour-network keys"),
+    ("experiment", "demo", "experiment"),
+])
+def test_incomparable_runs_are_refused_naming_the_difference(tmp_path, capsys, field, value, named):
+    _job(tmp_path, 0, 1)
+    _job(tmp_path, 1, 2, **{field: value})
+    with pytest.raises(IncomparableRuns, match=named) as e:
+        build_table(collect(tmp_path))
+    assert str(value) in str(e.value) or repr(value) in str(e.value)
+    assert main([str(tmp_path)]) == 2
+    assert named in capsys.readouterr().err
+    assert not (tmp_path / "table.md").exists()
+
+
+def test_a_failed_seed_and_a_missing_seed_are_in_the_footer(tmp_path):
+    _job(tmp_path, 0, 1, acc={"thor": 0.6})
+    _job(tmp_path, 1, 2, acc={"thor": 0.8})
+    _job(tmp_path, 2, 3, finished=False)          # crashed job: Hydra's .hydra/ but no run_summary.json
+    _job(tmp_path, 3, 1, ablation="thor")          # the thor ablation ran seed 1 only
+    _job(tmp_path, 4, 2, ablation="thor", finished=False)
+    t = build_table(collect(tmp_path))
+    md = to_markdown(t)
+    assert "failed / unfinished: seed 3 ablation thor2" in md
+    assert "failed / unfinished: seed 2 ablation thor" in md
+    assert "THOR: seed(s) [2] missing (mean over [1] only)" in md
+    rows = [r for r in t.rows if r[0] == "THOR"]
+    assert rows[0][1][0] == (pytest.approx(0.5), None, 1)  # the thor ablation row: one seed, no std
+    assert rows[1][1][0][2] == 2                            # the thor2 ablation's THOR row: seeds 1, 2 (not 3)
+
+
+def test_an_empty_folder_is_an_error(tmp_path, capsys):
+    assert main([str(tmp_path)]) == 2
+    assert "no thor2-run job folders" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_real_two_seed_smoke_multirun_aggregates(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"), THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-c", "from thor2exp.cli import run; run()", "-m", "experiment=smoke", "seed=1,2",
+           f"data_root={tmp_path / 'data'}", f"cache_dir={tmp_path / 'cache'}", f"hydra.sweep.dir={sweep}"]
+    p = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=1500)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert sorted(json.loads((sweep / str(i) / "run_summary.json").read_text())["seed"] for i in (0, 1)) == [1, 2]
+    agg = subprocess.run([sys.executable, "-c", "from thor2exp.cli import aggregate; aggregate()", str(sweep)],
+                         env=env, capture_output=True, text=True, timeout=300)
+    assert agg.returncode == 0, agg.stderr
+    assert "| THOR2 |" in agg.stdout and "±" in agg.stdout and "seeds [1, 2]" in agg.stdout
+    assert (sweep / "table.png").stat().st_size > 0
