@@ -102,3 +102,18 @@ def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, caps
 
 def test_thor2_run_alone_is_the_demo():
     assert _compose([]).experiment == "demo"
+
+
+@pytest.mark.parametrize("launcher,target,key,value", [
+    ("basic", "BasicLauncher", None, None),
+    ("joblib", "JoblibLauncher", "n_jobs", 2),
+    ("submitit_local", "LocalLauncher", "cpus_per_task", 1),
+    ("submitit_slurm", "SlurmLauncher", "timeout_min", 600),
+])
+def test_launcher_configs_are_ours(launcher, target, key, value, tmp_path):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("run", overrides=["experiment=smoke", f"hydra/launcher={launcher}",
+                                        f"hydra.sweep.dir={tmp_path}"], return_hydra_config=True)
+    assert cfg.hydra.launcher._target_.endswith(target)
+    if key:
+        assert cfg.hydra.launcher[key] == value

@@ -1,8 +1,8 @@
 # @package _global_
 # The demo (scripts/demo.sh): all 16 procedural objects, our cluttered scenes, THOR / M2 only / THOR2 per
 # occlusion level. A REDUCED recipe so that two seeds fit in ~15 minutes on 2 cores: a coarse view sphere
-# (45° azimuth x 40° polar = 40 views per object at 400 x 300, THOR: 5° x 5° at 800 x 600), 12 epochs instead of
-# 100 (lr decay after epoch 8 instead of 50), one scene frame per condition.
+# (45° azimuth x 40° polar = 40 views per object at 400 x 300; THOR: 5° x 5° at 800 x 600), 10 epochs of batch 64
+# instead of 100 of batch 32 (lr decay after epoch 6 instead of 50), one scene frame per condition (18 frames).
 experiment: demo
 dataset:                   # the evaluation set: our rendered scenes
   root: ${data_root}/scenes
@@ -20,7 +20,9 @@ render:
     videos_per_condition: 1
     frames_per_video: 1
 train:
-  epochs: 12
-  decay_after_epoch: 8
+  epochs: 10
+  decay_after_epoch: 6
+train_stage:
+  batch_size: 64
 eval_stage:
   scenes_per_condition: 1
