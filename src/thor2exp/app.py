@@ -12,8 +12,8 @@ numbered sub-folder of the run folder (so nothing a stage wrote is overwritten b
 
 Every stage resumes: a rerun with the same config reuses the colour network, the rendered views and frames and
 the cached descriptors, and only computes what is missing. Training the M1 / M2 view-set libraries, the THOR2
-decision and the paper-style tables are the next stages of the pipeline and are not part of this job yet; the
-summary says so rather than printing numbers that were not computed.
+decision and the paper-style tables are not part of this job; the composed pipeline ``thor2-run``
+(:mod:`thor2exp.pipeline`) runs them, and the summary points there rather than printing numbers it did not compute.
 """
 
 from __future__ import annotations
@@ -117,6 +117,6 @@ def _report(s: Mapping[str, Any]) -> str:
         f"run folder         {s['outputs']['run_dir']}",
         f"data / cache       {s['outputs']['data_root']}  /  {s['outputs']['cache_dir']}",
         "seconds            " + ", ".join(f"{k}={v:.1f}" for k, v in s["seconds"].items()),
-        "not run yet        " + "; ".join(s["pending_stages"]),
+        "not run yet        " + "; ".join(s["pending_stages"]) + " (thor2-run runs them: docs/experiments.md)",
     ]
     return "\n".join(lines)
