@@ -117,3 +117,20 @@ def test_launcher_configs_are_ours(launcher, target, key, value, tmp_path):
     assert cfg.hydra.launcher._target_.endswith(target)
     if key:
         assert cfg.hydra.launcher[key] == value
+
+
+@pytest.mark.slow
+def test_submitit_local_launcher_runs_a_smoke_job(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"), THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-c", "from thor2exp.cli import run; run()", "-m", "experiment=smoke", "seed=3",
+           f"data_root={tmp_path / 'data'}", f"cache_dir={tmp_path / 'cache'}", f"hydra.sweep.dir={sweep}",
+           "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=20"]
+    p = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=1500)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert json.loads((sweep / "0" / "run_summary.json").read_text())["seed"] == 3
+    assert any((sweep / ".submitit").rglob("*_result.pkl")) or any((sweep / ".submitit").iterdir())
