@@ -6,7 +6,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 t0=$(date +%s)
 bash scripts/setup.sh
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
+# one torch thread per process: two threads that wait for each other on a busy machine were measured 25x slower
+# (docs/models.md); the render and descriptor stages use `workers` processes instead.
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 out=${THOR2EXP_OUTPUTS:-outputs}
 sweep="$out/demo_multirun/$(date +%Y-%m-%d_%H-%M-%S)"
 echo "thor2 demo: a REDUCED recipe (coarse view sphere: 40 views per object at 400x300, 10 epochs, 18 scene frames);"
