@@ -6,6 +6,7 @@
 # each is skipped when its content-keyed result exists (colour network and descriptor caches: cache keys; renders:
 # COMPLETE markers; library: <data_root>/library/<key>/seed<seed>; evaluation: <data_root>/eval/<key>).
 defaults:
+  - paths: default
   - hydra: default
   - colornet: default
   - descriptor: default
@@ -22,8 +23,8 @@ defaults:
 
 experiment: ???           # set by conf/experiment/<name>.yaml
 seed: 0                    # training seed (weights, dropout, shuffles); the sweep axis
-data_root: ${oc.env:THOR2EXP_OUTPUTS,outputs}/run_data
-cache_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/cache
+data_root: ${paths.output_root}/run_data   # renders, libraries (library/<key>/seed<seed>), evaluations (eval/<key>)
+cache_dir: ${paths.cache_dir}
 workers: 2
 progress: true
 render_job: both           # both (views + our scenes) | views (the evaluation dataset is the user's, e.g. UW-IS)
@@ -87,3 +88,7 @@ eval_stage:                # the other thor2-eval keys
   scenes_per_condition: 2
   scene_method: null
 ablation: thor2
+
+hydra:
+  job:
+    name: thor2-run        # the run's log file: <run folder>/thor2-run.log

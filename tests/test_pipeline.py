@@ -53,9 +53,9 @@ def _smoke(tmp_path: Path, extra=()) -> list[str]:
 def test_a_misspelt_key_or_missing_dataset_fails_naming_it(tmp_path):
     from thor2exp.pipeline import run_pipeline
 
-    with pytest.raises(ConfigError, match="sed"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['sed'\]"):
         run_pipeline(_compose(_smoke(tmp_path, ["+sed=1"])), tmp_path / "r")
-    with pytest.raises(ConfigError, match="render_job"):
+    with pytest.raises(ConfigError, match="render_job='scenes'"):
         run_pipeline(_compose(_smoke(tmp_path, ["render_job=scenes"])), tmp_path / "r")
     with pytest.raises(ConfigError, match="dataset.root"):
         run_pipeline(_compose(["experiment=uwis_table2", f"data_root={tmp_path}", f"cache_dir={tmp_path}",

@@ -32,7 +32,7 @@ __all__ = ["run_pipeline", "shape_group_accuracy", "flatten_accuracy"]
 
 _KEYS = ("experiment", "seed", "data_root", "cache_dir", "workers", "progress", "render_job", "contact", "render",
          "colornet", "descriptor", "dataset", "model", "trainer", "logger", "split", "train", "train_stage", "eval",
-         "rules", "expect_weights", "eval_stage", "ablation", "hydra")
+         "rules", "expect_weights", "eval_stage", "ablation", "paths", "hydra")
 _TRAIN_STAGE_KEYS = ("family", "view_set", "layers", "batch_size", "num_workers", "group", "checkpoint_every_n_epochs")
 _EVAL_STAGE_KEYS = ("batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method")
 RENDER_JOBS = ("both", "views")
@@ -97,6 +97,7 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     c = dict(to_plain(cfg) or {})
     c.pop("hydra", None)
     require_keys(c, _KEYS, "run")
+    c.pop("paths", None)
     require_keys(c.get("train_stage") or {}, _TRAIN_STAGE_KEYS, "run.train_stage")
     require_keys(c.get("eval_stage") or {}, _EVAL_STAGE_KEYS, "run.eval_stage")
     for key in ("data_root", "cache_dir"):
