@@ -3,6 +3,7 @@
 #   thor2-eval library=... dataset=scenes dataset.root=outputs/default/scenes ablation=fusion_per_set
 #   thor2-eval -m library=... dataset.root=... ablation=thor,m2_only,thor2      # one run folder per ablation
 defaults:
+  - paths: default
   - dataset: uwis
   - descriptor: default
   - colornet: default
@@ -11,7 +12,7 @@ defaults:
   - ablation: thor2          # conf/ablation/*.yaml: Hydra diffs over this config (thor2 = the defaults)
 
 library: ???               # a thor2-train run folder (its train_summary.json names the library) or the library folder
-cache_dir: ${oc.env:THOR2EXP_OUTPUTS,outputs}/cache   # the descriptor cache (shared with thor2-prepare / thor2-train)
+cache_dir: ${paths.cache_dir}   # the descriptor cache (shared with thor2-prepare / thor2-train)
 eval:                      # thor2exp.eval.EvalParams
   methods: [thor, m2_only, thor2]   # thor = M1 only; m2_only; thor2 = M1 + M2 fused
   fusion: final            # final (A17: the more confident of the M1 / M2 decisions, tie M1) | per_set | mean

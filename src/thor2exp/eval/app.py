@@ -46,6 +46,7 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     c = dict(to_plain(cfg) or {})
     c.pop("hydra", None)
+    c.pop("paths", None)  # conf/paths (where run folders go); the app reads cache_dir
     require_keys(c, _APP_KEYS, "eval_app")
     for key in ("library", "dataset", "cache_dir"):
         if c.get(key) in (None, "", "???"):
