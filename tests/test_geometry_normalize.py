@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import open3d as o3d
 import pytest
 from hypothesis import given, settings, strategies as st
 
@@ -27,9 +28,8 @@ from thor2exp.geometry import (
     rotate_about_centroid,
     translate_to_origin,
 )
-from thor2exp.geometry.testing import box_surface, random_rotation
+from thor2exp.testing.geometry import box_surface, random_rotation
 
-o3d = pytest.importorskip("open3d")
 
 
 def _posed_box(rng, extent, step=0.006, distance=1.0):
@@ -292,7 +292,7 @@ def test_digitize_uniform_equals_numpy(seed, right, kind):
 
 
 def test_col_min_max_bit_identical(rng):
-    from thor2exp.geometry._fast import col_max, col_min
+    from thor2exp.geometry.reductions import col_max, col_min
 
     for a in (rng.normal(size=(1, 3)), rng.normal(size=(500, 3)), rng.integers(-9, 9, (77, 3)),
               np.asfortranarray(rng.normal(size=(40, 2))), rng.normal(size=(30, 5))[::2, 1:4]):

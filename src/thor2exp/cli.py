@@ -170,6 +170,14 @@ def aggregate() -> None:
     raise SystemExit(aggregate_main())
 
 
+@hydra.main(config_path=CONF_PATH, config_name="vit_app", version_base="1.3")
+def vit(cfg: DictConfig) -> None:
+    """Train / evaluate the RGB-D ViT baseline on crops (thor2-vit, docs/vit.md)."""
+    from thor2exp.models.vit_app import run_vit
+
+    run_app("thor2-vit", run_vit, cfg, ("output_root", "cache_dir"))
+
+
 def cache() -> None:
     """List the descriptor cache's entries or garbage-collect the unreferenced ones (thor2-cache list | gc).
 
@@ -192,4 +200,12 @@ def evaluate(cfg: DictConfig) -> None:
     """Evaluate THOR / M2 only / THOR2 with a trained library on a frame dataset (thor2-eval)."""
     from thor2exp.eval.app import run_eval
 
-    run_eval(cfg, _run_dir())
+    run_app("thor2-eval", run_eval, cfg, ("cache_dir",))
+
+
+@hydra.main(config_path=CONF_PATH, config_name="recognize_app", version_base="1.3")
+def recognize(cfg: DictConfig) -> None:
+    """thor2-recognize: labels for every frame of a folder with a trained library (docs/recognize.md)."""
+    from thor2exp.recognize_app import run_recognize
+
+    run_app("thor2-recognize", run_recognize, cfg, ("library",))

@@ -6,13 +6,16 @@ Public API (docs/render.md has a usage example):
   :func:`load_mesh_manifest`, :func:`hpr_matrix` (Panda3D setHpr), :func:`object_pose`;
 * rendering: :class:`Camera`, :class:`Light`, :class:`Renderer`, :func:`render` -> :class:`RenderResult`;
 * view sphere: :class:`ViewSphereParams`, :class:`LightingParams`, :func:`sphere_camera`, :func:`view_grid`,
-  :func:`render_view_library` -> :class:`LibrarySummary`, :func:`render_views_per_second`;
+  :func:`render_view_library` -> :class:`LibrarySummary`;
 * objects: :func:`procedural_objects`, :func:`write_object_set`, :class:`ObjectSetParams`, :func:`load_object_set`.
 
-(The cluttered-scene modules ``scenes``, ``sensor``, ``app``, ``contact`` build on this API.)
+(The cluttered-scene generator builds on this API: ``scenes`` (the dataset, its public entry point) with
+``scene_params``, ``backdrop``, ``arrangement``, ``scene_camera``, ``scene_frame``, ``uwis_writer`` and ``sensor``;
+``app`` and ``contact`` are the ``thor2-render`` app and its contact sheet. Layout names and tables come from
+:mod:`thor2exp.formats`.)
 """
 
-from .library import LibrarySummary, render_view_library, render_views_per_second
+from .library import LibrarySummary, render_view_library
 from .mesh import (
     ObjectSpec,
     TexturedMesh,
@@ -53,7 +56,6 @@ __all__ = [
     "procedural_objects",
     "render",
     "render_view_library",
-    "render_views_per_second",
     "sphere_camera",
     "transform_points",
     "view_grid",
