@@ -13,7 +13,8 @@ from thor2exp.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
-EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
+#: the thor2-run experiments (conf/experiment/ also holds thor2-vit's vit_*.yaml, diffs over vit_app.yaml)
+EXPERIMENTS = ("demo", "smoke", "uwis_table2", "ocid_table1")
 
 
 def _compose(overrides: list[str]):
@@ -22,7 +23,7 @@ def _compose(overrides: list[str]):
 
 
 def test_the_four_experiments_exist():
-    assert {"demo", "smoke", "uwis_table2", "ocid_table1"} <= set(EXPERIMENTS)
+    assert set(EXPERIMENTS) <= {p.stem for p in (CONF / "experiment").glob("*.yaml")}
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
