@@ -73,7 +73,7 @@ def compose_cfg(name, overrides):
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    from thor2exp.color.testing import SMALL_PARAMS, small_network
+    from thor2exp.testing.color import SMALL_PARAMS, small_network
     from thor2exp.models.app import run_train
 
     base = tmp_path_factory.mktemp("evalapp")
@@ -176,7 +176,7 @@ def test_lightning_test_loop(setup):
     from thor2exp.eval.module import EvalModule, objects_from_records
     from thor2exp.eval.rules import resolve_rules
     from thor2exp.models.library import ModelLibrary
-    from thor2exp.color.testing import SMALL_PARAMS
+    from thor2exp.testing.color import SMALL_PARAMS
 
     pred = LibraryPredictor(ModelLibrary.load(setup["lib"]))
     dm = EvalDataModule({"_target_": "uwis", "root": str(setup["scenes"])}, str(setup["cache"]),
