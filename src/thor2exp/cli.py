@@ -155,6 +155,21 @@ def main(cfg: DictConfig) -> None:
     run_app("thor2-main", run_main, cfg, ("data_root", "cache_dir"))
 
 
+@hydra.main(config_path=CONF_PATH, config_name="run", version_base="1.3")
+def run(cfg: DictConfig) -> None:
+    """The composed pipeline: colour network -> views -> descriptors -> library -> evaluation (thor2-run)."""
+    from thor2exp.pipeline import run_pipeline
+
+    run_app("thor2-run", run_pipeline, cfg, ("data_root", "cache_dir"))
+
+
+def aggregate() -> None:
+    """A sweep's run folders -> the paper-style tables (thor2-aggregate SWEEP_DIR). Plain argparse, not Hydra."""
+    from thor2exp.aggregate import main as aggregate_main
+
+    raise SystemExit(aggregate_main())
+
+
 @hydra.main(config_path=CONF_PATH, config_name="vit_app", version_base="1.3")
 def vit(cfg: DictConfig) -> None:
     """Train / evaluate the RGB-D ViT baseline on crops (thor2-vit, docs/vit.md)."""

@@ -1,0 +1,137 @@
+"""thor2-run: every experiment config composes; the smoke experiment runs end to end, reuses its stages, and the
+same seed twice gives byte-identical metrics.json."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from thor2exp.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+#: the thor2-run experiments (conf/experiment/ also holds thor2-vit's vit_*.yaml, diffs over vit_app.yaml)
+EXPERIMENTS = ("demo", "smoke", "uwis_table2", "ocid_table1")
+
+
+def _compose(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("run", overrides=overrides, return_hydra_config=False)
+
+
+def test_the_four_experiments_exist():
+    assert set(EXPERIMENTS) <= {p.stem for p in (CONF / "experiment").glob("*.yaml")}
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_every_experiment_composes(name):
+    from omegaconf import OmegaConf
+
+    cfg = _compose([f"experiment={name}", "seed=7"])
+    assert cfg.experiment == name and cfg.seed == 7
+    if name in ("demo", "smoke"):
+        assert cfg.dataset.root.endswith("scenes") and cfg.render_job == "both"
+    plain = OmegaConf.to_container(cfg, resolve=False)
+    assert set(plain) >= {"render", "train", "eval", "dataset", "train_stage", "eval_stage"}
+    if name in ("uwis_table2", "ocid_table1"):
+        assert cfg.render_job == "views" and OmegaConf.is_missing(cfg.dataset, "root")
+        assert cfg.render.objects.source == "manifest"
+
+
+@pytest.mark.parametrize("ablation", ["thor", "m2_only", "fusion_per_set"])
+def test_ablations_compose_over_an_experiment(ablation):
+    cfg = _compose(["experiment=smoke", f"ablation={ablation}"])
+    assert cfg.ablation == ablation and cfg.experiment == "smoke"
+
+
+def _smoke(tmp_path: Path, extra=()) -> list[str]:
+    return ["experiment=smoke", f"data_root={tmp_path / 'data'}", f"cache_dir={tmp_path / 'cache'}", *extra]
+
+
+def test_a_misspelt_key_or_missing_dataset_fails_naming_it(tmp_path):
+    from thor2exp.pipeline import run_pipeline
+
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['sed'\]"):
+        run_pipeline(_compose(_smoke(tmp_path, ["+sed=1"])), tmp_path / "r")
+    with pytest.raises(ConfigError, match="render_job='scenes'"):
+        run_pipeline(_compose(_smoke(tmp_path, ["render_job=scenes"])), tmp_path / "r")
+    with pytest.raises(ConfigError, match="dataset.root"):
+        run_pipeline(_compose(["experiment=uwis_table2", f"data_root={tmp_path}", f"cache_dir={tmp_path}",
+                               "render.objects.manifest=x.yaml"]), tmp_path / "r")
+
+
+def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, capsys):
+    from thor2exp.pipeline import run_pipeline
+
+    cfg = _compose(_smoke(tmp_path))
+    first = run_pipeline(cfg, tmp_path / "run1")
+    out = capsys.readouterr().out
+    assert "thor2-run summary: experiment=smoke seed=0" in out
+    assert set(first["accuracy"]) == {"thor", "m2_only", "thor2"}
+    assert first["counts"]["evaluated"] > 0
+    assert all(0.0 <= row["All"] <= 1.0 for row in first["accuracy"].values())
+    # same-shape / different-colour groups of the procedural objects: can (red, blue) and mug (red, blue)
+    assert set(first["shape_groups"]["thor"]) == {"shape:can", "shape:mug", "same_shape_groups"}
+    m1 = (tmp_path / "run1" / "06_eval" / "metrics.json").read_bytes()
+    assert json.loads((tmp_path / "run1" / "run_summary.json").read_text())["seed"] == 0
+    assert first["stages_reused"] == []
+
+    # the same config again: library and evaluation reused, identical metrics
+    second = run_pipeline(cfg, tmp_path / "run2")
+    assert second["stages_reused"] == ["05_train", "06_eval"]
+    assert (tmp_path / "run2" / "06_eval" / "metrics.json").read_bytes() == m1
+
+    # the same seed retrained from scratch (fresh library + evaluation folders, shared descriptor cache):
+    # byte-identical metrics.json
+    cfg3 = _compose(_smoke(tmp_path, [f"data_root={tmp_path / 'data'}"]))
+    import shutil
+
+    shutil.rmtree(tmp_path / "data" / "library")
+    shutil.rmtree(tmp_path / "data" / "eval")
+    third = run_pipeline(cfg3, tmp_path / "run3")
+    assert third["stages_reused"] == []
+    assert (tmp_path / "run3" / "06_eval" / "metrics.json").read_bytes() == m1
+
+    # another seed trains a new library in the same content-keyed folder family, reusing the descriptors
+    fourth = run_pipeline(_compose(_smoke(tmp_path, ["seed=1"])), tmp_path / "run4")
+    assert fourth["library"]["key"] == first["library"]["key"] and fourth["library"]["dir"].endswith("seed1")
+    assert fourth["stages_reused"] == []
+
+
+def test_thor2_run_alone_is_the_demo():
+    assert _compose([]).experiment == "demo"
+
+
+@pytest.mark.parametrize("launcher,target,key,value", [
+    ("basic", "BasicLauncher", None, None),
+    ("joblib", "JoblibLauncher", "n_jobs", 2),
+    ("submitit_local", "LocalLauncher", "cpus_per_task", 1),
+    ("submitit_slurm", "SlurmLauncher", "timeout_min", 600),
+])
+def test_launcher_configs_are_ours(launcher, target, key, value, tmp_path):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("run", overrides=["experiment=smoke", f"hydra/launcher={launcher}",
+                                        f"hydra.sweep.dir={tmp_path}"], return_hydra_config=True)
+    assert cfg.hydra.launcher._target_.endswith(target)
+    if key:
+        assert cfg.hydra.launcher[key] == value
+
+
+@pytest.mark.slow
+def test_submitit_local_launcher_runs_a_smoke_job(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"), THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-c", "from thor2exp.cli import run; run()", "-m", "experiment=smoke", "seed=3",
+           f"data_root={tmp_path / 'data'}", f"cache_dir={tmp_path / 'cache'}", f"hydra.sweep.dir={sweep}",
+           "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=20"]
+    p = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=1500)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert json.loads((sweep / "0" / "run_summary.json").read_text())["seed"] == 3
+    assert any((sweep / ".submitit").rglob("*_result.pkl")) or any((sweep / ".submitit").iterdir())
