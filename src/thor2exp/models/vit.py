@@ -319,7 +319,7 @@ def _resize_pos_embed(pe: torch.Tensor, n_tokens: int) -> torch.Tensor:
 def load_timm_weights(model: RGBDViT, path: str | Path, include_head: bool = False) -> LoadReport:
     """Copy a timm-layout state dict from ``path`` into ``model``.
 
-    Every encoder parameter must be in the file with its shape, and the file may hold nothing else, except:
+    Every encoder parameter must be in the file with its shape, and the file may hold nothing else; the exceptions:
     ``head.*`` (the pretrained classifier, ignored unless ``include_head``), a ``pos_embed`` of another square
     grid (bicubic resize), and, for early fusion, a 3-channel ``patch_embed.proj.weight`` (copied to both
     channel groups and halved, so a constant image pair gives the pretrained response). Anything else raises
