@@ -23,7 +23,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from benchmarks.util import result
+from benchmarks.util import RandomThorLibrary, result
 
 N_C = 23
 CLASSES = tuple(f"class_{i:02d}" for i in range(17))
@@ -66,38 +66,6 @@ class _Fixed:
 
     def predict(self, family, view_set, layers, x):
         return self.probs[family][x[:, 0].astype(np.int64)]
-
-
-class _Forward:
-    """Real ThorMLPs (random weights, eval mode), one per (family, set, L)."""
-
-    class_names = CLASSES
-
-    def __init__(self):
-        import torch
-
-        from thor2exp.models.mlp import ThorMLP
-
-        self.dims = {"m1": 1024, "m2": 1024 + N_C * 31}
-        self.models = {}
-        for f, d in self.dims.items():
-            for s in ("front", "side", "top"):
-                for L in range(1, 8):
-                    m = ThorMLP(L * d, len(CLASSES), seed=L)
-                    m.eval()
-                    self.models[(f, s, L)] = m
-        self.torch = torch
-
-    def per_layer_dim(self, family):
-        return self.dims[family]
-
-    def has(self, family, view_set, layers):
-        return (family, view_set, layers) in self.models
-
-    def predict(self, family, view_set, layers, x):
-        with self.torch.inference_mode():
-            return self.models[(family, view_set, layers)].predict_proba(self.torch.from_numpy(
-                np.ascontiguousarray(x))).numpy()
 
 
 def _decide_and_measure(n: int, rng) -> tuple[float, float]:
@@ -146,7 +114,7 @@ def run(quick: bool = False) -> list[dict]:
     nf = 2_000 if quick else 10_000  # the forward passes dominate: ~20 M multiply-adds per object
     chunk = min(nf, 10_000)
     objs, _ = _objects(nf, np.random.default_rng(1))
-    fw = _Forward()
+    fw = RandomThorLibrary(CLASSES, N_C)
     block = {f: np.random.default_rng(2).random((chunk, 7 * d), dtype=np.float32) for f, d in fw.dims.items()}
     params = EvalParams(bootstrap_resamples=1000)
     ep = plan_evaluation(objs, CLASSES, params, 7)

@@ -32,42 +32,9 @@ import time
 
 import numpy as np
 
-from benchmarks.util import result
+from benchmarks.util import RandomThorLibrary, result
 
 CLASSES = tuple(f"class_{i:02d}" for i in range(17))
-
-
-class _Library:
-    """A Predictor over real ThorMLPs (random weights, eval mode), one per (family, set, L)."""
-
-    class_names = CLASSES
-    max_layers = 7
-
-    def __init__(self, n_c: int):
-        import torch
-
-        from thor2exp.models.mlp import ThorMLP
-
-        self.dims = {"m1": 1024, "m2": 1024 + n_c * 31}
-        self.models = {}
-        for f, d in self.dims.items():
-            for s in ("front", "side", "top"):
-                for L in range(1, 8):
-                    m = ThorMLP(L * d, len(CLASSES), seed=L)
-                    m.eval()
-                    self.models[(f, s, L)] = m
-        self.torch = torch
-
-    def per_layer_dim(self, family):
-        return self.dims[family]
-
-    def has(self, family, view_set, layers):
-        return (family, view_set, layers) in self.models
-
-    def predict(self, family, view_set, layers, x):
-        with self.torch.inference_mode():
-            return self.models[(family, view_set, layers)].predict_proba(self.torch.from_numpy(
-                np.ascontiguousarray(x, dtype=np.float32))).numpy()
 
 
 def _pct(xs, q):
@@ -93,7 +60,7 @@ def run(quick: bool = False) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         palette = small_network(tmp)
     params = DescribeParams()
-    lib = _Library(int(palette.n_regions))
+    lib = RandomThorLibrary(CLASSES, int(palette.n_regions))
     possible = np.random.default_rng(0).random((len(CLASSES), 8)) < 0.5
     rows: list[dict] = []
     with Recognizer(FrameDescriber(params, palette, workers=2), lib, EvalParams(methods=("thor2",)),
