@@ -2,6 +2,7 @@
 #   thor2-eval library=outputs/train_app/<run> dataset=uwis dataset.root=/data/uwis
 #   thor2-eval library=... dataset=scenes dataset.root=outputs/default/scenes ablation=fusion_per_set
 #   thor2-eval -m library=... dataset.root=... ablation=thor,m2_only,thor2      # one run folder per ablation
+#   thor2-eval library=... dataset.root=... vit=outputs/vit/vit_synthetic/seed0  # + the RGB-D ViT baseline row
 defaults:
   - paths: default
   - dataset: uwis
@@ -21,7 +22,8 @@ eval:                      # thor2exp.eval.EvalParams
   seed: 0                  # bootstrap seed
   bootstrap_resamples: 1000
   conditions: [[environment, occlusion], [environment], [occlusion], [light], [category], [camera]]
-  mcnemar: [[thor, thor2]] # exact McNemar tests between these method pairs
+  mcnemar: [[thor, thor2], [vit, thor2]]  # exact McNemar tests between these method pairs (a pair with a method
+                           # that is not evaluated, e.g. vit without vit=, is left out)
   ece_bins: 15
 rules:                     # THOR's rule codes (spec §6.6), thor2exp.eval.rules.resolve_rules
   mode: auto               # auto (the table if it covers every class, else derived) | table | derive | none
@@ -39,4 +41,7 @@ figures: true              # confusion matrices, reliability diagram, Fig. 4-sty
 scenes_per_condition: 2    # frames per occlusion level drawn with green / red boxes (0 = none)
 scene_method: null         # null = the last method (thor2 by default)
 progress: false
+vit: null                  # a thor2-vit model folder (model.json) or run folder: adds the method `vit` (the RGB-D ViT
+                           # on the crops of the same objects; all methods are then scored on their common objects)
+vit_batch_size: 32         # crops per ViT forward pass
 ablation: thor2            # set by the ablation config (recorded in run_info.json)

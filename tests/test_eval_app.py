@@ -134,6 +134,45 @@ def test_eval_app_outputs_exclusions_and_reuse(setup, tmp_path, capsys):
     assert d3["methods"]["thor"]["accuracy"] == doc["methods"]["thor"]["accuracy"]
 
 
+def test_vit_method_column_and_metrics(setup, tmp_path, capsys):
+    """thor2-eval vit=<thor2-vit run folder>: the ViT's predictions of the crops of the same objects become the
+    method ``vit`` in predictions.csv and metrics.json (the same labels thor2-vit itself writes)."""
+    import csv
+
+    from thor2exp.eval.app import run_eval
+    from thor2exp.models.vit_app import run_vit
+
+    tiny = ["vit_model=tiny", "model.embed_dim=32", "model.depth=1", "model.num_heads=2", "model.img_size=32",
+            "crops.size=32"]
+    vrun = tmp_path / "vitrun"
+    run_vit(compose_cfg("vit_app", [f"dataset.root={setup['base'] / 'views'}", f"cache_dir={setup['cache']}",
+                                    f"output_root={tmp_path / 'vit'}", *tiny, "train.epochs=1", "batch_size=8",
+                                    "progress=false", "logger.name=none", "trainer.accelerator=cpu",
+                                    "eval_dataset._target_=uwis", f"eval_dataset.root={setup['scenes']}"]), vrun)
+    capsys.readouterr()
+    s = run_eval(compose_cfg("eval_app", eval_over(setup, f"vit={vrun}", "figures=false")), tmp_path / "r")
+    out = capsys.readouterr().out
+    assert s["methods"] == ["thor", "m2_only", "thor2", "vit"]
+    assert "note vit: a tiny ViT" in out and "not the paper's pretrained ViT-B/16" in out
+    doc = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    v = doc["methods"]["vit"]
+    assert doc["counts"]["evaluated"] == 8 and v["accuracy"]["All"]["All"]["n"] == 8  # every object has a crop
+    assert np.array(v["confusion"]).sum() == 8 and set(v["per_class"]) == {"red_box", "blue_slab"}
+    assert v["accuracy"]["All"]["All"]["ci95"] is not None and "environment" in v["accuracy"]
+    assert doc["mcnemar"]["vit_vs_thor2"]["n"] == 8
+    assert doc["external"]["vit"]["model_dir"].endswith("seed0")
+    rows = list(csv.DictReader((tmp_path / "r" / "predictions.csv").read_text().splitlines()))
+    own = {(r["frame_id"], r["instance_id"]): r for r in
+           csv.DictReader((vrun / "vit_predictions.csv").read_text().splitlines())}
+    ev = [r for r in rows if r["status"] == "evaluated"]
+    assert len(ev) == 8 and {r["vit_decided_by"] for r in ev} == {"vit"}
+    for r in ev:
+        o = own[(r["frame_id"], r["instance_id"])]
+        assert (r["vit_label"], r["vit_prob"]) == (o["vit_label"], o["vit_prob"])
+    with pytest.raises(ConfigError, match="neither a thor2-vit model folder"):
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"vit={tmp_path}", "figures=false")), tmp_path / "r2")
+
+
 def test_missing_model_counted_or_strict_error(setup, tmp_path):
     from thor2exp.eval.app import run_eval
 

@@ -170,3 +170,56 @@ def test_outputs_byte_identical(tmp_path):
                 "m1_layers", "m1_a_label", "m1_a_prob", "m1_path", "m1_label", "m2_prob", "thor_label",
                 "thor2_label", "thor2_decided_by"):
         assert col in head
+
+
+def test_external_vit_method_is_scored_on_the_common_objects(tmp_path):
+    """A method from outside the descriptor path (the ViT): its column, metrics and McNemar test; an object it
+    cannot decide is excluded for every method and counted once by reason."""
+    import csv
+
+    from thor2exp.eval.evaluate import ExternalMethod
+
+    objs, x = fabricate()
+    n = len(objs)
+    y = np.array([CLASSES.index(o.class_name) for o in objs])
+    lab = y.copy()
+    lab[::4] = (y[::4] + 1) % 3              # the ViT is wrong on every 4th object
+    lab[5], lab[6] = -1, -1                  # and has no crop for two objects
+    reason = [""] * n
+    reason[5], reason[6] = "empty_mask", ""
+    ext = ExternalMethod(lab, np.full(n, 0.5), tuple(reason), {"note": "a tiny ViT, not the paper's ViT-B/16"})
+    params = EvalParams(seed=3, mcnemar=(("thor", "thor2"), ("vit", "thor2")))
+    base = evaluate_arrays(objs, TablePredictor(), x, params, None, 7)
+    res = evaluate_arrays(objs, TablePredictor(), x, params, None, 7, external={"vit": ext})
+    doc = res.metrics
+    assert list(doc["methods"]) == ["thor", "m2_only", "thor2", "vit"]
+    assert doc["counts"]["evaluated"] == n - 2
+    assert doc["counts"]["excluded_by_reason"] == {"vit:empty_mask": 1, "vit:no_prediction": 1}
+    assert doc["counts"]["excluded_by_class"]["vit:empty_mask"] == {objs[5].class_name: 1}
+    keep = np.setdiff1d(np.arange(n), [5, 6])
+    vit_right = int((lab[keep] == y[keep]).sum())
+    for m in doc["methods"]:  # every method on the same 38 objects
+        assert doc["methods"][m]["accuracy"]["All"]["All"]["n"] == n - 2
+        assert np.array(doc["methods"][m]["confusion"]).sum() == n - 2
+    assert doc["methods"]["vit"]["accuracy"]["All"]["All"]["correct"] == vit_right
+    assert doc["methods"]["vit"]["accuracy"]["All"]["All"]["ci95"] is not None
+    thor_right = int((res.methods["thor"].label == res.y).sum())
+    base_thor = base.metrics["methods"]["thor"]["accuracy"]["All"]["All"]
+    m1_right_on_dropped = sum(int(base.methods["thor"].label[i] == base.y[i]) for i in (5, 6))
+    assert thor_right == base_thor["correct"] - m1_right_on_dropped
+    mc = doc["mcnemar"]["vit_vs_thor2"]
+    assert mc["n"] == n - 2 and mc["a_only_correct"] == 0  # thor2 is right on every object here
+    assert mc["b_only_correct"] == (n - 2) - vit_right
+    assert doc["external"]["vit"]["note"].startswith("a tiny ViT")
+    assert "vit_vs_thor2" not in base.metrics["mcnemar"]  # a pair with a method not evaluated is left out
+    assert "note vit: a tiny ViT" in format_table(doc)
+    write_outputs(res, tmp_path, figures=False)
+    rows = list(csv.DictReader((tmp_path / "predictions.csv").read_text().splitlines()))
+    ev = [r for r in rows if r["status"] == "evaluated"]
+    assert len(ev) == n - 2 and {r["vit_decided_by"] for r in ev} == {"vit"}
+    assert [r["vit_label"] for r in ev] == [CLASSES[int(v)] for v in lab[keep]]
+    assert sorted(r["status"] for r in rows if r["status"] != "evaluated") == ["vit:empty_mask",
+                                                                               "vit:no_prediction"]
+    with pytest.raises(ConfigError, match="predictions for"):
+        evaluate_arrays(objs, TablePredictor(), x, params, None, 7,
+                        external={"vit": ExternalMethod(lab[:3], np.ones(3), ("",) * 3)})

@@ -6,9 +6,12 @@
 2. :class:`~thor2exp.data.datamodules.EvalDataModule` prepares (``prepare=true``) or only loads the evaluation
    descriptor cache; a second method / ablation on the same descriptors reuses that entry (content key);
 3. the library's descriptor and colour-network keys must equal the evaluation cache's (an error names both);
-4. ``trainer.predict`` of :class:`~thor2exp.eval.module.EvalModule` fills the per-set softmax batch by batch; the
+4. with ``vit=<thor2-vit model or run folder>``: the ViT predicts the crops of the same objects
+   (:func:`~thor2exp.eval.vit.vit_method`, crop cache beside the descriptor cache) and becomes the method ``vit``;
+   every method is then scored on the objects all of them decide (docs/eval.md);
+5. ``trainer.predict`` of :class:`~thor2exp.eval.module.EvalModule` fills the per-set softmax batch by batch; the
    decision of every method runs once over all objects;
-5. ``predictions.csv``, ``metrics.json``, ``figures/`` and ``eval_summary.json`` are written; the per-condition
+6. ``predictions.csv``, ``metrics.json``, ``figures/`` and ``eval_summary.json`` are written; the per-condition
    table is printed.
 """
 
@@ -32,7 +35,7 @@ __all__ = ["run_eval"]
 
 _APP_KEYS = ("paths", "dataset", "descriptor", "colornet", "hydra", "library", "cache_dir", "eval", "rules", "prepare",
              "prepare_workers", "batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method",
-             "progress", "expect_weights", "ablation")
+             "progress", "expect_weights", "ablation", "vit", "vit_batch_size")
 
 
 def _load_library(path: str | Path):
@@ -94,8 +97,17 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     possible, rules = resolve_rules(c.get("rules"), predictor.class_names)
     rule_info = {"mode": (c.get("rules") or {}).get("mode", "auto"), **(rules.to_dict() if rules else {})}
     objects = objects_from_records(dm.records)
+    external = {}
+    if c.get("vit") not in (None, ""):
+        from .vit import vit_method
+
+        external["vit"] = vit_method(c["vit"], objects, predictor.class_names, dataset, str(c["cache_dir"]),
+                                     batch_size=int(c.get("vit_batch_size") or 32), prepare=bool(c.get("prepare", True)),
+                                     prepare_workers=int(c.get("prepare_workers", 1)),
+                                     progress=bool(c.get("progress", False)), strict=bool(params.strict),
+                                     frames_per_unit=c.get("frames_per_unit", 64))
     module = EvalModule(predictor, objects, params, possible, predictor.max_layers,
-                        extra_excluded=summ["excluded_by_reason"], rule_info=rule_info)
+                        extra_excluded=summ["excluded_by_reason"], rule_info=rule_info, external=external)
 
     import lightning as L
 

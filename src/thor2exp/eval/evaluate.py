@@ -6,6 +6,13 @@ runs once over every object:
 1. :func:`plan_evaluation` (records -> which objects are evaluated, their :class:`DecisionPlan`, true labels);
 2. :func:`predict_batch` per batch of X_Lmax rows (any order; rows are positions in the plan);
 3. :func:`finish_evaluation` (the decisions of every method, exclusions ``no_model``, the metrics).
+
+Methods decided outside the descriptor path (the RGB-D ViT baseline, ``vit``) join at step 3 as
+:class:`ExternalMethod`: a label / probability per input object, or no prediction with a reason. Every method is
+then scored on the **common evaluated set**: an object that one method cannot decide (no descriptor model, no ViT
+crop) is excluded for all of them and counted once, under the first reason (descriptor reasons first, then
+``<method>:<reason>``, e.g. ``vit:empty_mask``), so that the accuracies, intervals and McNemar tests of all methods
+are over the same objects.
 """
 
 from __future__ import annotations
@@ -20,10 +27,16 @@ from . import metrics as M
 from .decision import (FAMILIES, FUSIONS, METHODS, DecisionPlan, FamilyDecision, MethodDecision, Predictor,
                        decide_methods, plan_from_views, predict_sets)
 
-__all__ = ["EvalParams", "ObjectInfo", "EvalPlan", "EvalResult", "plan_views", "plan_evaluation", "predict_batch",
+__all__ = ["EvalParams", "ObjectInfo", "EvalPlan", "EvalResult", "ExternalMethod", "EXTERNAL_METHODS", "plan_views",
+           "plan_evaluation", "predict_batch",
            "finish_evaluation", "evaluate_arrays", "LAYER_SOURCES"]
 
 LAYER_SOURCES = ("view", "max")
+#: methods that come from outside the descriptor path (:class:`ExternalMethod`); they may appear in ``eval.mcnemar``
+#: (a pair with a method that is not evaluated is left out).
+EXTERNAL_METHODS = ("vit",)
+#: ``MethodDecision.decided_by`` of an external method (predictions.csv writes the method's name)
+EXTERNAL_DECIDED_BY = 2
 
 
 @dataclass(frozen=True)
@@ -61,8 +74,9 @@ class EvalParams:
         if self.layer_source not in LAYER_SOURCES:
             raise ConfigError(f"eval.layer_source={self.layer_source!r}: choose one of {list(LAYER_SOURCES)}")
         for p in self.mcnemar:
-            if len(p) != 2 or any(m not in METHODS for m in p):
-                raise ConfigError(f"eval.mcnemar={[list(q) for q in self.mcnemar]}: pairs of methods {list(METHODS)}")
+            if len(p) != 2 or any(m not in METHODS + EXTERNAL_METHODS for m in p):
+                raise ConfigError(f"eval.mcnemar={[list(q) for q in self.mcnemar]}: pairs of methods "
+                                  f"{list(METHODS + EXTERNAL_METHODS)}")
         for name in ("bootstrap_resamples", "ece_bins"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -85,6 +99,30 @@ class ObjectInfo:
     class_name: str
     tags: Mapping[str, Any]
     view: Any
+
+
+@dataclass(frozen=True)
+class ExternalMethod:
+    """A method decided outside the descriptor path (module docstring), per input object (the positions of
+    ``objects`` given to :func:`plan_evaluation`): ``label`` (n,) int64 class index in the evaluation's
+    ``class_names`` order, -1 = no prediction; ``prob`` (n,) float64; ``reason`` (n,) the exclusion reason where
+    ``label`` is -1 (written as ``<name>:<reason>``); ``info``: what metrics.json records about the method (its
+    model folder, a note)."""
+
+    label: np.ndarray
+    prob: np.ndarray
+    reason: tuple[str, ...]
+    info: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        lab = np.asarray(self.label, dtype=np.int64).reshape(-1)
+        prob = np.asarray(self.prob, dtype=np.float64).reshape(-1)
+        if not (len(lab) == len(prob) == len(self.reason)):
+            raise ConfigError(f"external method: {len(lab)} labels, {len(prob)} probabilities, "
+                              f"{len(self.reason)} reasons")
+        object.__setattr__(self, "label", lab)
+        object.__setattr__(self, "prob", prob)
+        object.__setattr__(self, "reason", tuple(str(r) for r in self.reason))
 
 
 @dataclass
@@ -184,11 +222,13 @@ def _missing_models(ep: EvalPlan, f: str, bad: np.ndarray) -> list[str]:
 
 
 def finish_evaluation(ep: EvalPlan, params: EvalParams, possible: np.ndarray | None,
-                      extra_excluded: Mapping[str, int] | None = None, rule_info: Mapping[str, Any] | None = None
-                      ) -> EvalResult:
+                      extra_excluded: Mapping[str, int] | None = None, rule_info: Mapping[str, Any] | None = None,
+                      external: Mapping[str, ExternalMethod] | None = None) -> EvalResult:
     """Decide every method over all predicted objects, exclude ``no_model`` objects, compute the metrics.
 
-    ``extra_excluded``: reason -> count of objects excluded before this stage (the descriptor cache's skips)."""
+    ``extra_excluded``: reason -> count of objects excluded before this stage (the descriptor cache's skips).
+    ``external``: name (:data:`EXTERNAL_METHODS`) -> :class:`ExternalMethod`, decided after the descriptor
+    methods, on the common evaluated set (module docstring)."""
     if ep.filled is not None and not ep.filled.all():
         raise ConfigError(f"{int((~ep.filled).sum())} planned objects got no predictions (the batches did not "
                           f"cover the dataset)")
@@ -202,12 +242,29 @@ def finish_evaluation(ep: EvalPlan, params: EvalParams, possible: np.ndarray | N
         ok &= ~bad
     excluded = list(ep.excluded) + [("no_model", int(ep.rows[i]), ep.objects[int(ep.rows[i])].class_name)
                                     for i in np.flatnonzero(~ok)]
+    external = dict(external or {})
+    for name, ext in external.items():
+        if name not in EXTERNAL_METHODS:
+            raise ConfigError(f"external method {name!r}: choose one of {list(EXTERNAL_METHODS)}")
+        if len(ext.label) != len(ep.objects):
+            raise ConfigError(f"external method {name}: {len(ext.label)} predictions for {len(ep.objects)} objects")
+        if len(ext.label) and int(ext.label.max()) >= len(ep.class_names):
+            raise ConfigError(f"external method {name}: a label index >= {len(ep.class_names)} classes")
+        miss = ok & (ext.label[ep.rows] < 0)
+        excluded += [(f"{name}:{ext.reason[int(ep.rows[i])] or 'no_prediction'}", int(ep.rows[i]),
+                      ep.objects[int(ep.rows[i])].class_name) for i in np.flatnonzero(miss)]
+        ok &= ~miss
     keep = np.flatnonzero(ok)
     rows, plan, y = ep.rows[keep], ep.plan.take(keep), ep.y[keep]
     probs = {f: ep.probs[f][keep] for f in ep.families}
     fams, meths = decide_methods(probs, plan, possible, params.methods, params.fusion)
+    for name, ext in external.items():
+        meths[name] = MethodDecision(ext.label[rows], ext.prob[rows],
+                                     np.full(len(rows), EXTERNAL_DECIDED_BY, np.int8))
     tags = [ep.objects[int(r)].tags for r in rows]
     doc = compute_metrics(ep.class_names, y, fams, meths, tags, params, excluded, extra_excluded, rule_info)
+    if external:
+        doc["external"] = {name: dict(ext.info) for name, ext in external.items()}
     return EvalResult(ep.objects, ep.class_names, rows, plan, y, fams, meths, excluded, doc)
 
 
@@ -260,9 +317,10 @@ def _paths():
 
 
 def evaluate_arrays(objects: Sequence[ObjectInfo], predictor: Predictor, x_full: Mapping[str, np.ndarray],
-                    params: EvalParams, possible: np.ndarray | None, max_layers: int) -> EvalResult:
+                    params: EvalParams, possible: np.ndarray | None, max_layers: int,
+                    external: Mapping[str, ExternalMethod] | None = None) -> EvalResult:
     """All three steps on in-memory arrays (x_full: family -> (n_objects, L_max · d) rows of ``objects``)."""
     ep = plan_evaluation(objects, predictor.class_names, params, max_layers)
     if len(ep.rows):
         predict_batch(ep, predictor, np.arange(len(ep.rows)), {f: np.asarray(x)[ep.rows] for f, x in x_full.items()})
-    return finish_evaluation(ep, params, possible)
+    return finish_evaluation(ep, params, possible, external=external)

@@ -15,7 +15,8 @@ import numpy as np
 
 from ..errors import ConfigError
 from .decision import Predictor
-from .evaluate import EvalParams, EvalPlan, EvalResult, ObjectInfo, finish_evaluation, plan_evaluation, predict_batch
+from .evaluate import (EvalParams, EvalPlan, EvalResult, ExternalMethod, ObjectInfo, finish_evaluation,
+                       plan_evaluation, predict_batch)
 
 __all__ = ["EvalModule", "objects_from_records", "FEATURE_KEYS"]
 
@@ -36,13 +37,16 @@ def objects_from_records(records) -> list[ObjectInfo]:
 class EvalModule(L.LightningModule):
     """Wrap the decision for a Trainer. ``predictor``: a :class:`Predictor` (e.g. LibraryPredictor);
     ``objects``: ObjectInfo per dataset row; ``possible``: the rule matrix (None = confidence only);
-    ``extra_excluded``: reason -> count excluded before (the cache's skips); ``rule_info``: for metrics.json."""
+    ``extra_excluded``: reason -> count excluded before (the cache's skips); ``rule_info``: for metrics.json;
+    ``external``: methods decided outside the descriptor path (:class:`~thor2exp.eval.evaluate.ExternalMethod`,
+    the ViT), per object."""
 
     def __init__(self, predictor: Predictor, objects, params: EvalParams, possible: np.ndarray | None,
                  max_layers: int, extra_excluded: Mapping[str, int] | None = None,
-                 rule_info: Mapping[str, Any] | None = None):
+                 rule_info: Mapping[str, Any] | None = None, external: Mapping[str, ExternalMethod] | None = None):
         super().__init__()
         self.predictor, self.params, self.possible = predictor, params, possible
+        self.external = dict(external or {})
         self.extra_excluded, self.rule_info = dict(extra_excluded or {}), rule_info
         self.objects = list(objects)
         self.max_layers = int(max_layers)
@@ -81,10 +85,12 @@ class EvalModule(L.LightningModule):
         self._step(batch)
 
     def on_predict_epoch_end(self) -> None:
-        self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info)
+        self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info,
+                                        self.external)
 
     def on_test_epoch_end(self) -> None:
-        self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info)
+        self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info,
+                                        self.external)
         for m, d in self.result.metrics["methods"].items():
             a = d["accuracy"]["All"]["All"]["accuracy"]
             if a is not None and a == a:

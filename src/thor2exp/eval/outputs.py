@@ -42,7 +42,7 @@ def prediction_rows(res: EvalResult) -> tuple[list[str], list[list[str]]]:
         head += [f"{m}_label", f"{m}_prob", f"{m}_decided_by"]
     cn = res.class_names
     lab = lambda i: "" if int(i) < 0 else cn[int(i)]
-    by = {0: "m1", 1: "m2", -1: "m1+m2"}
+    by = {0: "m1", 1: "m2", -1: "m1+m2"}  # anything else: an external method (the ViT) decided by itself
     out: list[list[str]] = []
     sets_str = ["+".join(VIEW_SETS[int(s)] for s in row if s >= 0) for row in res.plan.sets]
     fam_cols = {f: (res.families[f].set_label, res.families[f].set_prob, res.families[f].path,
@@ -58,7 +58,7 @@ def prediction_rows(res: EvalResult) -> tuple[list[str], list[list[str]]]:
                     _f(sp[j, 1]), PATHS[int(path[j])], lab(fl[j]), _f(fp[j])]
         for m in meths:
             md = res.methods[m]
-            row += [lab(md.label[j]), _f(md.prob[j]), by[int(md.decided_by[j])]]
+            row += [lab(md.label[j]), _f(md.prob[j]), by.get(int(md.decided_by[j]), m)]
         out.append(row)
     for reason, i, cname in sorted(res.excluded, key=lambda e: e[1]):
         o = res.objects[i]
@@ -134,6 +134,9 @@ def format_table(doc: Mapping[str, Any]) -> str:
     for f, c in doc.get("calibration", {}).items():
         if c["ece"] is not None:
             lines.append(f"ECE {f}: {c['ece']:.4f}")
+    for m, info in doc.get("external", {}).items():
+        if info.get("note"):
+            lines.append(f"note {m}: {info['note']}")
     return "\n".join(lines)
 
 

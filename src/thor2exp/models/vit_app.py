@@ -31,7 +31,7 @@ from ..config import to_plain
 from ..errors import ConfigError, require_keys
 from ..runinfo import atomic_write_text, git_commit, write_run_info
 
-__all__ = ["run_vit", "load_vit", "resolve_precision", "MODEL_FILE", "MODEL_JSON"]
+__all__ = ["run_vit", "load_vit", "resolve_precision", "vit_note", "MODEL_FILE", "MODEL_JSON"]
 
 MODEL_FILE, MODEL_JSON = "model.safetensors", "model.json"
 _APP_KEYS = ("paths", "dataset", "model", "hydra", "name", "output_root", "cache_dir", "seed", "view_set", "objects", "real",
@@ -49,6 +49,19 @@ def resolve_precision(precision: Any) -> Any:
 
         return "bf16-mixed" if torch.cuda.is_available() else "32-true"
     return precision
+
+
+def vit_note(model: Mapping[str, Any], epochs: Any) -> str | None:
+    """The warning printed beside every ViT result that is not the paper's pretrained ViT-B/16 (None for a
+    ViT-B/16 loaded from weights). ``model``: ViTParams fields; ``epochs``: how long it was trained."""
+    arch, weights = str(model.get("arch")), model.get("weights")
+    if arch == "vit_base_patch16_224" and weights:
+        return None
+    d = [f"{k} {model[k]}" for k in ("embed_dim", "depth", "num_heads") if model.get(k)]
+    size = f", {model.get('img_size')} px crops" if model.get("img_size") not in (None, 224) else ""
+    return (f"a {arch.split('_')[1]} ViT ({', '.join(d) + ', ' if d else ''}"
+            f"{'random init' if not weights else 'weights ' + str(weights)}{size}, {epochs} epochs) is not the "
+            f"paper's pretrained ViT-B/16; its accuracy is not comparable to the paper's RGB-D ViT rows")
 
 
 def _trainer_kwargs(trainer: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -248,10 +261,9 @@ def run_vit(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     ev = dict(c.get("eval_dataset") or {})
     if ev.get("_target_"):
         summary["eval"] = _evaluate({**c, "eval_dataset": ev}, vit.float(), list(dm.class_names), run_dir)
-    if model_cfg.arch != "vit_base_patch16_224" or not model_cfg.weights:
-        summary["note"] = (f"a {model_cfg.arch.split('_')[1]} ViT ({'random init' if not model_cfg.weights else 'weights ' + model_cfg.weights}, "
-                           f"{train_cfg.epochs} epochs) is not the paper's pretrained ViT-B/16; its accuracy is not "
-                           f"comparable to the paper's RGB-D ViT rows")
+    note = vit_note(model_cfg.to_dict(), train_cfg.epochs)
+    if note:
+        summary["note"] = note
     summary["seconds"] = round(time.perf_counter() - t0, 3)
     atomic_write_text(run_dir / "vit_summary.json", json.dumps(summary, indent=2, sort_keys=True, default=str))
     print(_format(summary), flush=True)
