@@ -2,7 +2,8 @@
 #   thor2-run experiment=demo                                   # the demo (reduced recipe, procedural objects)
 #   thor2-run -m experiment=smoke seed=1,2                      # a seed sweep; thor2-aggregate <sweep dir>
 #   thor2-run -m experiment=demo seed=2019,2020,2021,2022,2023 ablation=thor2,fusion_per_set
-# Stages: colour network -> training views (render) -> descriptor caches -> M1/M2 library -> evaluation -> report;
+# Stages: colour network -> training views (render) -> descriptor caches -> M1/M2 library -> [RGB-D ViT, vit.enabled]
+# -> evaluation -> report;
 # each is skipped when its content-keyed result exists (colour network and descriptor caches: cache keys; renders:
 # COMPLETE markers; library: <data_root>/library/<key>/seed<seed>; evaluation: <data_root>/eval/<key>).
 defaults:
@@ -17,6 +18,7 @@ defaults:
   - model: keras
   - trainer: default
   - logger: csv
+  - vit_model@vit.model: tiny   # the ViT stage's model (conf/vit_model/; used only with vit.enabled)
   - _self_
   - experiment: demo         # conf/experiment/<name>.yaml (thor2-run alone = the demo)
   - ablation: thor2          # conf/ablation/<name>.yaml (thor | m2_only | thor2 | ...)
@@ -62,6 +64,43 @@ train_stage:               # the other thor2-train keys
   num_workers: 0
   group: true
   checkpoint_every_n_epochs: 1
+# --- the RGB-D ViT baseline (stage 05b_vit, thor2-vit's keys; docs/vit.md): off unless an experiment enables it ---
+vit:
+  enabled: false           # true: train a ViT on the training views' crops and add the method `vit` to the evaluation
+  model:
+    init_seed: ${seed}     # the ViT's initial weights follow the run's seed
+  view_set: all
+  crops:
+    size: 224
+    pad: 0.1
+    min_side: 16
+    mask_background: false
+    normals:
+      fill_iterations: 10
+      min_depth_m: 1.0e-06
+      max_depth_m: null
+  train:
+    epochs: 30
+    lr: 1.0e-04
+    min_lr: 1.0e-06
+    weight_decay: 0.05
+    betas: [0.9, 0.999]
+    eps: 1.0e-08
+    warmup_epochs: 2.0
+    label_smoothing: 0.0
+  trainer:
+    accelerator: auto
+    devices: 1
+    strategy: auto
+    precision: auto        # bf16-mixed with CUDA, else 32-true
+    deterministic: true
+    log_every_n_steps: 50
+    limit_train_batches: null
+    limit_val_batches: null
+    fast_dev_run: false
+    enable_model_summary: false
+  batch_size: 32
+  eval_batch_size: 64
 # --- the evaluation (thor2-eval's keys) ---
 eval:
   methods: [thor, m2_only, thor2]
@@ -71,7 +110,7 @@ eval:
   seed: 0
   bootstrap_resamples: 1000
   conditions: [[environment, occlusion], [environment], [occlusion], [light], [category], [camera]]
-  mcnemar: [[thor, thor2]]
+  mcnemar: [[thor, thor2], [vit, thor2]]   # a pair with a method not evaluated (vit when vit.enabled=false) is left out
   ece_bins: 15
 rules:
   mode: auto

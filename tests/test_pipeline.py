@@ -70,7 +70,11 @@ def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, caps
     first = run_pipeline(cfg, tmp_path / "run1")
     out = capsys.readouterr().out
     assert "thor2-run summary: experiment=smoke seed=0" in out
-    assert set(first["accuracy"]) == {"thor", "m2_only", "thor2"}
+    # the smoke experiment's minimal ViT stage: its row, and the plain statement that it is not the paper's ViT
+    assert set(first["accuracy"]) == {"thor", "m2_only", "thor2", "vit"}
+    assert "not the paper's pretrained ViT-B/16" in out.split("thor2-run summary")[1]
+    assert first["vit"]["trained"] and Path(first["vit"]["dir"], "model.safetensors").is_file()
+    assert (tmp_path / "run1" / "05b_vit" / "vit_summary.json").is_file()
     assert first["counts"]["evaluated"] > 0
     assert all(0.0 <= row["All"] <= 1.0 for row in first["accuracy"].values())
     # same-shape / different-colour groups of the procedural objects: can (red, blue) and mug (red, blue)
@@ -81,7 +85,7 @@ def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, caps
 
     # the same config again: library and evaluation reused, identical metrics
     second = run_pipeline(cfg, tmp_path / "run2")
-    assert second["stages_reused"] == ["05_train", "06_eval"]
+    assert second["stages_reused"] == ["05_train", "05b_vit", "06_eval"]
     assert (tmp_path / "run2" / "06_eval" / "metrics.json").read_bytes() == m1
 
     # the same seed retrained from scratch (fresh library + evaluation folders, shared descriptor cache):
@@ -91,6 +95,7 @@ def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, caps
 
     shutil.rmtree(tmp_path / "data" / "library")
     shutil.rmtree(tmp_path / "data" / "eval")
+    shutil.rmtree(tmp_path / "data" / "vit")
     third = run_pipeline(cfg3, tmp_path / "run3")
     assert third["stages_reused"] == []
     assert (tmp_path / "run3" / "06_eval" / "metrics.json").read_bytes() == m1
@@ -99,6 +104,17 @@ def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, caps
     fourth = run_pipeline(_compose(_smoke(tmp_path, ["seed=1"])), tmp_path / "run4")
     assert fourth["library"]["key"] == first["library"]["key"] and fourth["library"]["dir"].endswith("seed1")
     assert fourth["stages_reused"] == []
+    assert fourth["vit"]["dir"].endswith("seed1") and fourth["vit"]["trained"]
+
+
+def test_vit_stage_is_off_by_default_and_keys_are_checked(tmp_path):
+    from thor2exp.pipeline import run_pipeline
+
+    cfg = _compose(["experiment=uwis_table2", "render.objects.manifest=x.yaml"])
+    assert cfg.vit.enabled is False and cfg.vit.model.init_seed == cfg.seed
+    assert _compose(["experiment=demo"]).vit.enabled is True
+    with pytest.raises(ConfigError, match=r"run.vit: unknown key\(s\) \['epochs'\]"):
+        run_pipeline(_compose(_smoke(tmp_path, ["+vit.epochs=3"])), tmp_path / "r")
 
 
 def test_thor2_run_alone_is_the_demo():

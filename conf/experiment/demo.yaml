@@ -26,3 +26,24 @@ train_stage:
   batch_size: 64
 eval_stage:
   scenes_per_condition: 1
+# The demo's ViT row (stage 05b_vit): a TINY ViT trained BRIEFLY from random weights on the demo's synthetic crops,
+# NOT the paper's pretrained ViT-B/16 (the printed report says so). Sized for ~60 s per seed on a quiet 2-core
+# machine (crops, cached across seeds, + training + predicting the 94 scene objects; measured ~30-50 s on the loaded
+# build machine): 4 blocks of width 96 (3 heads), 8 x 8 patches of 48 x 48 crops (36 tokens), 8 epochs of the 512
+# training crops at lr 1e-3. Crops mask the background (the views are rendered on black; THOR gets the instance
+# mask too): without it this ViT scored ~12 % on the scenes against ~65 % with it (one seed, docs/vit.md).
+vit:
+  enabled: true
+  model:
+    img_size: 48
+    patch_size: 8
+    embed_dim: 96
+    depth: 4
+    num_heads: 3
+  crops:
+    size: 48
+    mask_background: true
+  train:
+    epochs: 8
+    lr: 1.0e-03
+    warmup_epochs: 1.0

@@ -32,3 +32,18 @@ eval:
   bootstrap_resamples: 100
 eval_stage:
   figures: false
+vit:                       # a minimal ViT stage (1 block of width 32 on 32 x 32 crops, 1 epoch): it only has to run
+  enabled: true
+  model:
+    img_size: 32
+    patch_size: 8
+    embed_dim: 32
+    depth: 1
+    num_heads: 2
+  crops:
+    size: 32
+    mask_background: true
+  train:
+    epochs: 1
+    warmup_epochs: 0.0
+  batch_size: 16

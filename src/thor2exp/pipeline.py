@@ -9,9 +9,12 @@ into a numbered sub-folder of the run folder:
 4. ``05_train``     the M1 / M2 library in ``<data_root>/library/<key>/seed<seed>``: ``key`` hashes everything the
    weights depend on (objects, view sphere, descriptor, colour network, model, recipe, split, families, view sets,
    layers, batch size); finished model folders are skipped by ``run_train`` itself;
+5b. ``05b_vit``    (``vit.enabled``) the RGB-D ViT baseline (``thor2-vit``'s ``run_vit``) on the crops of the training
+   views, in ``<data_root>/vit/<key>/seed<seed>``: ``key`` hashes the objects, the view sphere, the split and the
+   ``vit`` settings; a finished model folder is loaded, not retrained. Its folder becomes the evaluation's ``vit=``;
 6. ``06_eval``      the evaluation in ``<data_root>/eval/<key>``: ``key`` hashes the library key, the seed and every
-   evaluation setting; a finished one (``eval_summary.json``) is not recomputed. Its files are copied into the run
-   folder;
+   evaluation setting (with the ViT: its folder, so its key and seed); a finished one (``eval_summary.json``) is not
+   recomputed. Its files are copied into the run folder;
 7. ``run_summary.json`` + the printed report (what :mod:`thor2exp.aggregate` reads).
 """
 
@@ -32,9 +35,10 @@ __all__ = ["run_pipeline", "shape_group_accuracy", "flatten_accuracy"]
 
 _KEYS = ("experiment", "seed", "data_root", "cache_dir", "workers", "progress", "render_job", "contact", "render",
          "colornet", "descriptor", "dataset", "model", "trainer", "logger", "split", "train", "train_stage", "eval",
-         "rules", "expect_weights", "eval_stage", "ablation", "paths", "hydra")
+         "rules", "expect_weights", "eval_stage", "ablation", "paths", "hydra", "vit")
 _TRAIN_STAGE_KEYS = ("family", "view_set", "layers", "batch_size", "num_workers", "group", "checkpoint_every_n_epochs")
 _EVAL_STAGE_KEYS = ("batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method")
+_VIT_STAGE_KEYS = ("enabled", "model", "view_set", "crops", "train", "trainer", "batch_size", "eval_batch_size")
 RENDER_JOBS = ("both", "views")
 
 
@@ -100,6 +104,8 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     c.pop("paths", None)
     require_keys(c.get("train_stage") or {}, _TRAIN_STAGE_KEYS, "run.train_stage")
     require_keys(c.get("eval_stage") or {}, _EVAL_STAGE_KEYS, "run.eval_stage")
+    vit_cfg = dict(c.get("vit") or {"enabled": False})
+    require_keys(vit_cfg, _VIT_STAGE_KEYS, "run.vit")
     for key in ("data_root", "cache_dir"):
         if c.get(key) in (None, "", "???"):
             raise ConfigError(f"run.{key}: required, e.g. {key}=outputs/run_data")
@@ -162,6 +168,25 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     if not train.get("trained"):
         skipped.append("05_train")
 
+    vit = None
+    if vit_cfg.get("enabled"):
+        from .models.vit_app import run_vit
+
+        vkey = stable_hash("vit-v1", render_cfg.get("objects"), render_cfg.get("views"), c.get("split"),
+                           {k: vit_cfg.get(k) for k in ("model", "view_set", "crops", "train", "batch_size")},
+                           length=12)
+        vit = stage("05b_vit", run_vit, {
+            "dataset": {"_target_": "thor2exp.data.synthetic.SyntheticLibrary", "root": str(views_root)},
+            "model": vit_cfg.get("model"), "name": vkey, "output_root": str(data_root / "vit"),
+            "cache_dir": str(cache_dir), "seed": seed, "view_set": vit_cfg.get("view_set", "all"), "objects": None,
+            "real": None, "eval_dataset": {"_target_": None}, "crops": vit_cfg.get("crops"), "split": c.get("split"),
+            "train": vit_cfg.get("train"), "trainer": vit_cfg.get("trainer"), "logger": {"name": "csv"},
+            "batch_size": int(vit_cfg.get("batch_size", 32)),
+            "eval_batch_size": int(vit_cfg.get("eval_batch_size", 64)), "num_workers": 0, "prepare_workers": workers, "progress": progress, "strict": False})
+        vit["key"] = vkey
+        if not vit.get("trained"):
+            skipped.append("05b_vit")
+
     es = dict(c["eval_stage"])
     eval_cfg = {"dataset": dataset, "descriptor": c.get("descriptor"), "colornet": c.get("colornet"),
                 "library": str(library_dir), "cache_dir": str(cache_dir), "eval": c.get("eval"),
@@ -169,6 +194,8 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                 "batch_size": es["batch_size"], "frames_per_unit": es["frames_per_unit"], "figures": es["figures"],
                 "scenes_per_condition": es["scenes_per_condition"], "scene_method": es["scene_method"],
                 "progress": False, "expect_weights": c.get("expect_weights"), "ablation": c.get("ablation")}
+    if vit is not None:  # only then: an evaluation without the ViT keeps its key
+        eval_cfg.update(vit=vit["model_dir"], vit_batch_size=int(vit_cfg.get("eval_batch_size", 64)))
     eval_key = stable_hash("eval-v1", lib_key, seed, {k: v for k, v in eval_cfg.items()
                                                         if k not in ("progress", "prepare_workers", "library",
                                                                      "cache_dir")}, length=12)
@@ -197,6 +224,10 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         "accuracy": flatten_accuracy(metrics),
         "shape_groups": shape_group_accuracy(metrics, groups) if groups else {},
         "counts": metrics["counts"],
+        "vit": None if vit is None else {"key": vit["key"], "dir": vit["model_dir"], "trained": vit.get("trained"),
+                                         "val_acc": (vit.get("metrics") or {}).get("val/acc")},
+        "notes": [f"{m}: {info['note']}" for m, info in sorted((metrics.get("external") or {}).items())
+                  if info.get("note")],
         "colornet": {k: colornet.get(k) for k in ("n_regions", "n_edges", "coverage")},
         "descriptors": {"training": views.get("descriptors"), "scenes": scenes.get("descriptors"),
                         "training_skipped": views.get("skipped"), "scenes_skipped": scenes.get("skipped")},
@@ -222,6 +253,8 @@ def _report(s: Mapping[str, Any], run_dir: Path) -> str:
         if s["shape_groups"]:
             extra = f"   same-shape groups {_pct(s['shape_groups'][m]['same_shape_groups']['accuracy'])} %"
         lines.append(f"{m:<10} All {_pct(row.get('All'))} %{extra}")
+    for note in s.get("notes") or []:
+        lines.append(f"note               {note}")
     lines += [f"reused stages      {', '.join(s['stages_reused']) or 'none'}", f"run folder         {run_dir}",
               "seconds            " + ", ".join(f"{k}={v:.1f}" for k, v in s["seconds"].items())]
     return "\n".join(lines)
