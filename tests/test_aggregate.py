@@ -118,3 +118,24 @@ def test_a_real_two_seed_smoke_multirun_aggregates(tmp_path):
     assert agg.returncode == 0, agg.stderr
     assert "| THOR2 |" in agg.stdout and "±" in agg.stdout and "seeds [1, 2]" in agg.stdout
     assert (sweep / "table.png").stat().st_size > 0
+
+
+def test_vit_rows_sit_beside_the_thor_rows_with_their_note(tmp_path):
+    note = "vit: a tiny ViT (random init, 8 epochs) is not the paper's pretrained ViT-B/16"
+    for num, seed, (t, v) in ((0, 1, (0.6, 0.3)), (1, 2, (0.8, 0.5))):
+        acc = {m: {"All": a, "occlusion=1": a / 2} for m, a in (("thor", t), ("m2_only", 0.5), ("thor2", 0.7),
+                                                                 ("vit", v))}
+        _job(tmp_path, num, seed, accuracy=acc, shape_groups={}, notes=[note])
+    _job(tmp_path, 2, 1, ablation="fusion_per_set", accuracy={"thor2": {"All": 0.7}, "vit": {"All": 0.3}},
+         shape_groups={}, notes=[note])
+    t = build_table(collect(tmp_path))
+    assert [label for label, _ in t.rows] == ["THOR", "M2 only", "THOR2", "ViT", "THOR2 [fusion_per_set]",
+                                              "ViT [fusion_per_set]"]
+    mean, std, n = dict(t.rows)["ViT"][0]
+    assert n == 2 and mean == pytest.approx(0.4) and std == pytest.approx(0.1414213562, rel=1e-6)
+    assert f"note {note}" in t.footer and sum(f.startswith("note ") for f in t.footer) == 1
+    assert main([str(tmp_path)]) == 0
+    assert "| ViT | 40.0 ± 14.1 | 20.0 ± 7.1 |" in (tmp_path / "table.md").read_text()
+    assert "ViT,All,0.400000,0.141421,2" in (tmp_path / "table.csv").read_text()
+    assert r"ViT & 40.0 $\pm$ 14.1" in (tmp_path / "table.tex").read_text()
+    assert (tmp_path / "table.png").stat().st_size > 0

@@ -156,6 +156,8 @@ def build_table(runs: Sequence[Run]) -> Table:
             missing = [s for s in all_seeds if s not in have]
             if missing:
                 footer.append(f"{_row_label(method, abl)}: seed(s) {missing} missing (mean over {sorted(have)} only)")
+    # the runs' own warnings (e.g. that the ViT row is a tiny ViT, not the paper's ViT-B/16), once each
+    footer += [f"note {n}" for n in sorted({str(n) for r in done for n in (r.summary.get("notes") or [])})]
     experiment = str(done[0].summary.get("experiment"))
     return Table(experiment, tuple(order), tuple(rows), tuple(all_seeds), tuple(footer))
 
