@@ -197,8 +197,7 @@ class FrameCropStage(_Lazy):
         return list(self._units())
 
     def compute(self, unit: str) -> UnitResult:
-        from .frames import FrameDecodeError, record_skips
-        from .stages import plain_values
+        from .stages import iter_unit_frames
 
         try:
             group, fids = self._units()[unit]
@@ -209,26 +208,7 @@ class FrameCropStage(_Lazy):
         skips = SkipCounter()
         crops, cid, inst, fidx = [], [], [], []
         frames, objects, excluded = [], [], []
-        for fid in fids:
-            local = SkipCounter()
-            try:
-                frame = reader.load(fid)
-                record_skips(local, frame)
-            except FrameDecodeError as e:
-                if self.strict:
-                    raise
-                frame = reader.load_or_skip(fid, local)
-                skips.merge(local)
-                excluded.append({"frame_id": fid, "instance_id": None, "class_name": None, "reason": "corrupt_input",
-                                 "count": local.total, "message": str(e), "tags": {"dataset": reader.dataset},
-                                 "file": str(e.path)})
-                continue
-            skips.merge(local)
-            tags = plain_values(dict(frame.tags))
-            for skip in frame.skipped:
-                excluded.append({"frame_id": fid, "instance_id": skip.context.get("instance"),
-                                 "class_name": skip.context.get("name"), "reason": skip.reason, "count": 1,
-                                 "message": str(skip), "tags": tags, "file": None})
+        for fid, frame, tags in iter_unit_frames(reader, fids, skips, excluded, self.strict):
             fi = len(frames)
             frames.append({"frame_id": fid, "tags": tags})
             has_depth = tags.get("has_depth", True)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -35,6 +35,7 @@ from ..cache import KeyInputs, UnitResult
 from ..hashing import file_manifest
 
 __all__ = ["SyntheticDescriptorStage", "FrameDescriptorStage", "DESCRIPTOR_DTYPE", "frame_groups", "frame_units",
+           "iter_unit_frames",
            "resolved_dataset_config", "excluded_objects", "strict_violations", "skip_examples"]
 
 #: dtype of the cached persistence images and colour embeddings.
@@ -266,6 +267,50 @@ def frame_units(frame_ids: Sequence[str], frames_per_unit: int | None) -> dict[s
     return out
 
 
+def iter_unit_frames(reader: Any, fids: Sequence[str], skips: SkipCounter, excluded: list[dict[str, Any]],
+                     strict: bool = False, file_of: Callable[[str], Any] | None = None,
+                     corrupt_message: Callable[[Exception, SkipCounter], str] | None = None
+                     ) -> Iterator[tuple[str, Any, dict[str, Any]]]:
+    """The frame loop of a frame dataset's work unit, shared by :class:`FrameDescriptorStage` and
+    :class:`~thor2exp.data.crops.FrameCropStage`: yield ``(frame id, frame, tags)`` for every decodable frame of
+    ``fids`` in order (``tags`` = the frame's tags as plain values).
+
+    Per frame, into the unit's ``skips`` counter and ``excluded`` list: a corrupt frame raises when ``strict``;
+    otherwise its annotated objects are counted (``reader.load_or_skip``) and one ``corrupt_input`` entry with
+    their ``count`` is appended (``message``: ``corrupt_message(error, counter)``, default ``str(error)``; ``file``:
+    the file that failed to decode). A decoded frame's own per-object skips (empty masks, unknown classes) are
+    counted and appended one entry each (``file``: ``file_of(frame id)``, or None).
+    """
+    from .frames import FrameDecodeError, record_skips
+
+    for fid in fids:
+        local = SkipCounter()
+        error = None
+        try:  # strict readers raise; lenient ones count (as FrameReader.load_or_skip)
+            frame = reader.load(fid)
+            record_skips(local, frame)
+        except FrameDecodeError as e:
+            if strict:
+                raise
+            error = e  # the file that failed to decode; load_or_skip counts it per annotated object
+            frame = reader.load_or_skip(fid, local)
+        skips.merge(local)
+        if frame is None:  # undecodable frame: counted once per annotated object
+            bad = None if error is None else getattr(error, "path", None)
+            excluded.append({"frame_id": fid, "instance_id": None, "class_name": None, "reason": "corrupt_input",
+                             "count": local.total,
+                             "message": str(error) if corrupt_message is None else corrupt_message(error, local),
+                             "tags": {"dataset": reader.dataset},
+                             "file": bad if bad is not None else (file_of(fid) if file_of else None)})
+            continue
+        tags = plain_values(dict(frame.tags))
+        for skip in frame.skipped:  # empty masks, unknown classes (already counted above)
+            excluded.append({"frame_id": fid, "instance_id": skip.context.get("instance"),
+                             "class_name": skip.context.get("name"), "reason": skip.reason, "count": 1,
+                             "message": str(skip), "tags": tags, "file": file_of(fid) if file_of else None})
+        yield fid, frame, tags
+
+
 class FrameDescriptorStage(_LazyStage):
     """Test-time descriptors of every evaluated object of a frame dataset (spec §6.2-§6.4).
 
@@ -355,8 +400,6 @@ class FrameDescriptorStage(_LazyStage):
         objects: list[dict[str, Any]] = []
         excluded: list[dict[str, Any]] = []
 
-        from .frames import FrameDecodeError, record_skips
-
         def frame_file(fid: str) -> str | None:
             """The frame's files as one glob (``.../41/images/000000_*``), or its first file."""
             files = [str(f) for f in reader.frame_files(fid)]
@@ -370,28 +413,11 @@ class FrameDescriptorStage(_LazyStage):
             excluded.append({"frame_id": fid, "instance_id": inst, "class_name": cname, "reason": skip.reason,
                              "count": 1, "message": str(skip), "tags": tags, "file": frame_file(fid)})
 
-        for fid in fids:
-            local = SkipCounter()
-            bad_file = None
-            try:  # strict readers raise; lenient ones count (as FrameReader.load_or_skip)
-                frame = reader.load(fid)
-                record_skips(local, frame)
-            except FrameDecodeError as e:
-                if self.strict:
-                    raise
-                bad_file = e.path  # the file that failed to decode; load_or_skip counts it per annotated object
-                frame = reader.load_or_skip(fid, local)
-            skips.merge(local)
-            if frame is None:  # undecodable frame: counted once per annotated object
-                excluded.append({"frame_id": fid, "instance_id": None, "class_name": None, "reason": "corrupt_input",
-                                 "count": local.total, "message": local.examples.get("corrupt_input", ""),
-                                 "tags": {"dataset": reader.dataset}, "file": bad_file or frame_file(fid)})
-                continue
-            tags = plain_values(dict(frame.tags))
-            for skip in frame.skipped:  # empty masks, unknown classes (already counted by load_or_skip)
-                excluded.append({"frame_id": fid, "instance_id": skip.context.get("instance"),
-                                 "class_name": skip.context.get("name"), "reason": skip.reason, "count": 1,
-                                 "message": str(skip), "tags": tags, "file": frame_file(fid)})
+        def corrupt_message(error, counter: SkipCounter) -> str:
+            return counter.examples.get("corrupt_input", "")
+
+        for fid, frame, tags in iter_unit_frames(reader, fids, skips, excluded, self.strict, file_of=frame_file,
+                                                 corrupt_message=corrupt_message):
             fi = len(frames)
             frames.append({"frame_id": fid, "tags": tags, "ignored": {str(k): v for k, v in frame.ignored.items()}})
             ids = sorted(frame.instances)
