@@ -13,6 +13,8 @@ out=${THOR2EXP_OUTPUTS:-outputs}
 sweep="$out/demo_multirun/$(date +%Y-%m-%d_%H-%M-%S)"
 echo "thor2 demo: a REDUCED recipe (coarse view sphere: 40 views per object at 400x300, 10 epochs, 18 scene frames);"
 echo "            THOR's recipe is 2376 views per object at 800x600 and 100 epochs. Numbers are not the paper's."
+echo "            The ViT row is a TINY ViT briefly trained from random weights (4 blocks, 48 px crops, 8 epochs),"
+echo "            NOT the paper's pretrained ViT-B/16; its numbers are not comparable to the paper's ViT rows."
 .venv/bin/thor2-run -m experiment=demo seed=2019,2020 "hydra.sweep.dir=$sweep" "$@"
 .venv/bin/thor2-aggregate "$sweep"
 echo "thor2 demo: REDUCED recipe; run folders, figures and tables in $sweep ($(( $(date +%s) - t0 )) s in all)"

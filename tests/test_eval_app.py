@@ -134,21 +134,29 @@ def test_eval_app_outputs_exclusions_and_reuse(setup, tmp_path, capsys):
     assert d3["methods"]["thor"]["accuracy"] == doc["methods"]["thor"]["accuracy"]
 
 
-def test_vit_method_column_and_metrics(setup, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def vit_run(setup):
+    """A thor2-vit run folder: a minimal ViT trained 1 epoch on the library's views, predicting the scenes."""
+    from thor2exp.models.vit_app import run_vit
+
+    tiny = ["vit_model=tiny", "model.embed_dim=32", "model.depth=1", "model.num_heads=2", "model.img_size=32",
+            "crops.size=32"]
+    vrun = setup["base"] / "vitrun"
+    run_vit(compose_cfg("vit_app", [f"dataset.root={setup['base'] / 'views'}", f"cache_dir={setup['cache']}",
+                                    f"output_root={setup['base'] / 'vit'}", *tiny, "train.epochs=1", "batch_size=8",
+                                    "progress=false", "logger.name=none", "trainer.accelerator=cpu",
+                                    "eval_dataset._target_=uwis", f"eval_dataset.root={setup['scenes']}"]), vrun)
+    return vrun
+
+
+def test_vit_method_column_and_metrics(setup, vit_run, tmp_path, capsys):
     """thor2-eval vit=<thor2-vit run folder>: the ViT's predictions of the crops of the same objects become the
     method ``vit`` in predictions.csv and metrics.json (the same labels thor2-vit itself writes)."""
     import csv
 
     from thor2exp.eval.app import run_eval
-    from thor2exp.models.vit_app import run_vit
 
-    tiny = ["vit_model=tiny", "model.embed_dim=32", "model.depth=1", "model.num_heads=2", "model.img_size=32",
-            "crops.size=32"]
-    vrun = tmp_path / "vitrun"
-    run_vit(compose_cfg("vit_app", [f"dataset.root={setup['base'] / 'views'}", f"cache_dir={setup['cache']}",
-                                    f"output_root={tmp_path / 'vit'}", *tiny, "train.epochs=1", "batch_size=8",
-                                    "progress=false", "logger.name=none", "trainer.accelerator=cpu",
-                                    "eval_dataset._target_=uwis", f"eval_dataset.root={setup['scenes']}"]), vrun)
+    vrun = vit_run
     capsys.readouterr()
     s = run_eval(compose_cfg("eval_app", eval_over(setup, f"vit={vrun}", "figures=false")), tmp_path / "r")
     out = capsys.readouterr().out
@@ -247,18 +255,19 @@ def _dims(base: Path) -> Path:
     return p
 
 
-def test_subprocess_cli(setup, tmp_path):
+def test_subprocess_cli(setup, vit_run, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
                THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
     proc = subprocess.run([sys.executable, "-c", "from thor2exp.cli import evaluate; evaluate()",
-                           *eval_over(setup, "ablation=fusion_per_set", "figures=false")],
+                           *eval_over(setup, "ablation=fusion_per_set", "figures=false", f"vit={vit_run}")],
                           capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "accuracy (%)" in proc.stdout and "thor2" in proc.stdout
+    assert "note vit:" in proc.stdout and "McNemar vit_vs_thor2" in proc.stdout
     runs = list((tmp_path / "out" / "eval_app").glob("*/metrics.json"))
     assert len(runs) == 1
     doc = json.loads(runs[0].read_text())
-    assert doc["settings"]["fusion"] == "per_set"
+    assert doc["settings"]["fusion"] == "per_set" and "vit" in doc["methods"]
     bad = subprocess.run([sys.executable, "-c", "from thor2exp.cli import evaluate; evaluate()",
                           *eval_over(setup, "eval.fusoin=mean")], capture_output=True, text=True, env=env, cwd=ROOT,
                          timeout=120)

@@ -212,6 +212,8 @@ def test_external_vit_method_is_scored_on_the_common_objects(tmp_path):
     assert mc["b_only_correct"] == (n - 2) - vit_right
     assert doc["external"]["vit"]["note"].startswith("a tiny ViT")
     assert "vit_vs_thor2" not in base.metrics["mcnemar"]  # a pair with a method not evaluated is left out
+    # ... and without the ViT the metrics are those of the default settings, unchanged
+    assert base.metrics == evaluate_arrays(objs, TablePredictor(), x, EvalParams(seed=3), None, 7).metrics
     assert "note vit: a tiny ViT" in format_table(doc)
     write_outputs(res, tmp_path, figures=False)
     rows = list(csv.DictReader((tmp_path / "predictions.csv").read_text().splitlines()))
