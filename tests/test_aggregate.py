@@ -117,6 +117,8 @@ def test_a_real_two_seed_smoke_multirun_aggregates(tmp_path):
                          env=env, capture_output=True, text=True, timeout=300)
     assert agg.returncode == 0, agg.stderr
     assert "| THOR2 |" in agg.stdout and "±" in agg.stdout and "seeds [1, 2]" in agg.stdout
+    # the smoke experiment's minimal ViT stage gives its row and the footer's warning
+    assert "| ViT |" in agg.stdout and "not the paper's pretrained ViT-B/16" in agg.stdout
     assert (sweep / "table.png").stat().st_size > 0
 
 
