@@ -182,7 +182,8 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
             "real": None, "eval_dataset": {"_target_": None}, "crops": vit_cfg.get("crops"), "split": c.get("split"),
             "train": vit_cfg.get("train"), "trainer": vit_cfg.get("trainer"), "logger": {"name": "csv"},
             "batch_size": int(vit_cfg.get("batch_size", 32)),
-            "eval_batch_size": int(vit_cfg.get("eval_batch_size", 64)), "num_workers": 0, "prepare_workers": workers, "progress": progress, "strict": False})
+            "eval_batch_size": int(vit_cfg.get("eval_batch_size", 64)), "num_workers": 0,
+            "prepare_workers": workers, "progress": progress, "strict": False})
         vit["key"] = vkey
         if not vit.get("trained"):
             skipped.append("05b_vit")

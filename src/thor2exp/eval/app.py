@@ -102,7 +102,8 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         from .vit import vit_method
 
         external["vit"] = vit_method(c["vit"], objects, predictor.class_names, dataset, str(c["cache_dir"]),
-                                     batch_size=int(c.get("vit_batch_size") or 32), prepare=bool(c.get("prepare", True)),
+                                     batch_size=int(c.get("vit_batch_size") or 32),
+                                     prepare=bool(c.get("prepare", True)),
                                      prepare_workers=int(c.get("prepare_workers", 1)),
                                      progress=bool(c.get("progress", False)), strict=bool(params.strict),
                                      frames_per_unit=c.get("frames_per_unit", 64))

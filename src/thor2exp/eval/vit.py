@@ -89,6 +89,7 @@ def vit_method(vit: str | Path, objects: Sequence[ObjectInfo], class_names: Sequ
         excluded_by_reason[e["reason"]] = excluded_by_reason.get(e["reason"], 0) + int(e.get("count", 1))
     info = {"model_dir": str(folder), "arch": meta["model"].get("arch"), "model": meta["model"],
             "epochs": meta.get("epochs"), "crops": meta["crops"], "crop_cache": str(dm.entry.path),
-            "crops_predicted": int(len(dm.records)), "crops_excluded_by_reason": dict(sorted(excluded_by_reason.items())),
+            "crops_predicted": int(len(dm.records)),
+            "crops_excluded_by_reason": dict(sorted(excluded_by_reason.items())),
             "note": vit_note(meta["model"], meta.get("epochs"))}
     return ExternalMethod(lab, prob, tuple(reason), info)
