@@ -61,7 +61,27 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    path.write_bytes(buf.tobytes())
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(buf.tobytes())
+    tmp.replace(path)                 # atomic: an interrupted write leaves no half image
+
+
+def tally_predictions(path: Path) -> tuple[dict[str, int], dict[str, int]]:
+    """Frame / object counts and the not-recognised reasons of a ``predictions.jsonl`` (one JSON line per frame)."""
+    counts = {"frames": 0, "objects": 0, "recognised": 0, "with_truth": 0, "correct": 0}
+    reasons: dict[str, int] = {}
+    for line in Path(path).read_text().splitlines():
+        counts["frames"] += 1
+        for d in json.loads(line)["objects"]:
+            counts["objects"] += 1
+            if d["reason"] is None:
+                counts["recognised"] += 1
+                if d["true_class"] is not None:
+                    counts["with_truth"] += 1
+                    counts["correct"] += int(d["true_class"] == d["label"])
+            else:
+                reasons[str(d["reason"])] = reasons.get(str(d["reason"]), 0) + 1
+    return counts, reasons
 
 
 def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
@@ -90,8 +110,6 @@ def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         fids = fids[:int(c["max_frames"])]
     if not fids:
         raise ConfigError(f"input={c['input']}: no frames found (expected <video>/images/<id>_rgb.png ...)")
-    counts: dict[str, int] = {"frames": 0, "objects": 0, "recognised": 0, "correct": 0, "with_truth": 0}
-    reasons: dict[str, int] = {}
     img_dir = run_dir / "images"
     pred_path = run_dir / "predictions.jsonl"
     interrupted, stop = False, None
@@ -113,25 +131,19 @@ def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                     d = r.to_dict()
                     d["true_class"] = truth.get(r.instance_id)
                     objs.append(d)
-                    counts["objects"] += 1
-                    if r.recognised:
-                        counts["recognised"] += 1
-                        if r.instance_id in truth:
-                            counts["with_truth"] += 1
-                            counts["correct"] += int(truth[r.instance_id] == r.label)
-                    else:
-                        reasons[str(r.reason)] = reasons.get(str(r.reason), 0) + 1
-                out.write(json.dumps({"frame_id": fid, "tags": to_plain(dict(frame.tags)), "objects": objs},
-                                     sort_keys=True, default=str) + "\n")
-                out.flush()
+                # The image first, the line last: a frame counts once its line is written (the summary is
+                # tallied from predictions.jsonl, so an interruption between two steps cannot make them disagree).
                 if bool(c.get("images", True)):
                     _write_png(img_dir / (fid.replace("/", "_") + ".png"),
                                annotate(frame.rgb, frame.labels, recs, truth))
-                counts["frames"] += 1
+                out.write(json.dumps({"frame_id": fid, "tags": to_plain(dict(frame.tags)), "objects": objs},
+                                     sort_keys=True, default=str) + "\n")
+                out.flush()
         except (KeyboardInterrupt, Interrupted) as e:
             interrupted, stop = True, e
         finally:
             bar.close()
+    counts, reasons = tally_predictions(pred_path)
     n = max(counts["frames"], 1)
     summary = {"input": str(c["input"]), "library": str(c["library"]), "method": c.get("method", "thor2"),
                "counts": counts, "not_recognised": dict(sorted(reasons.items())), "interrupted": interrupted,
