@@ -291,3 +291,32 @@ def test_describe_with_the_real_small_colour_network(small_frame, tmp_path):
         assert np.all(d.embeddings[min(d.n_layers, 7):] == 0) and np.isfinite(d.embeddings).all()
     views = describe_synthetic_view(*_synthetic_view(3), palette=net)
     assert all(v.embeddings.shape == (7, net.n_regions, 31) for v in views)
+
+
+def test_occlusion_flip_switch(small_frame, small_result):
+    """view.occlusion_flip=false (the no_object_unity ablation): the need-to-flip test still runs and is reported
+    (the layer rule reads it), but the cloud is never turned by Rz(pi), so an occluded object's descriptors are
+    those of the same cloud without occlusion flags; an unflipped object's descriptors do not change."""
+    from dataclasses import replace
+
+    from thor2exp.hashing import canonical_json, stable_hash
+
+    off = DescribeParams(view=ViewParams(occlusion_flip=False))
+    pal = FakePalette.random(4, seed=2)
+    flipped = [d.instance_id for d in small_result.objects if d.need_to_flip]
+    kept = [d.instance_id for d in small_result.objects if not d.need_to_flip]
+    assert flipped and kept
+    for k in (flipped[0], kept[0]):
+        cloud = _cloud_from_frame(small_frame, k)
+        on_d, off_d = describe_cloud(cloud, palette=pal), describe_cloud(cloud, off, palette=pal)
+        plain = describe_cloud(replace(cloud, boundary=np.zeros_like(cloud.boundary)), palette=pal)
+        assert not plain.need_to_flip and off_d.need_to_flip == on_d.need_to_flip
+        # the layer rule still reads the test (its half of the ablation is eval.layer_source=max)
+        assert off_d.view.layers == (min(off_d.n_layers, 7) if off_d.need_to_flip else 7)
+        assert np.array_equal(off_d.images, plain.images) and np.array_equal(off_d.embeddings, plain.embeddings)
+        assert np.array_equal(on_d.images, plain.images) == (k in kept)
+    with pytest.raises(ConfigError, match="occlusion_flip"):
+        ViewParams(occlusion_flip="no")
+    # the default leaves every existing cache key as it was; the switch gives new keys
+    assert "occlusion_flip" not in canonical_json(DescribeParams())
+    assert stable_hash(off) != stable_hash(DescribeParams())

@@ -199,3 +199,36 @@ def test_product_orders_and_fallback_agree(rng, monkeypatch, color_hi, max_count
         np.testing.assert_allclose(e, embeddings_from_matrices(c, pal.delta), rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(e, np.swapaxes(_reference_c(pts, colors, pal, DescriptorParams(tops2=tp))
                                                   @ pal.delta, 1, 2), rtol=1e-13, atol=1e-13)
+
+
+def test_identity_delta_gives_the_transposed_strip_counts(rng):
+    """tops2.delta=identity (the tops2_no_delta ablation): E^i = C^iᵀ exactly, through every entry point."""
+    from thor2exp.descriptors import color_matrices, compute_descriptors
+    from thor2exp.errors import ConfigError
+
+    pal = _pure_palette()
+    pts = np.array([(0.0, 0.0, 0.0), (0.0, 0.1, 0.0), (0.01, 0.0, 0.0), (0.02, 0.0, 0.0), (0.025, 0.2, 0.0),
+                    (0.15, 0.0, 0.1)])
+    colors = np.tile(np.array(RED, dtype=np.uint8), (len(pts), 1))
+    ident = DescriptorParams(tops2=Tops2Params(delta="identity"))
+    e = tops2_embeddings(pts, colors, pal, ident)
+    expected = np.zeros((2, 4, 31))
+    for layer, strip, count in ((0, 0, 2), (0, 1, 3), (1, 6, 1)):
+        expected[layer][2, strip] = count  # the raw point counts of region 2, no Δ row
+    np.testing.assert_array_equal(e, expected)
+    assert not np.array_equal(tops2_embeddings(pts, colors, pal, DescriptorParams()), e)  # Δ does matter here
+    # a random cloud, the fused path and the strip-fraction option: E = C^T exactly
+    pts = aligned_cloud(rng, 500)
+    colors = rng.integers(0, 256, (500, 3), dtype=np.uint8)
+    pal = FakePalette.random(6, seed=3)
+    for tp in (Tops2Params(delta="identity"), Tops2Params(delta="identity", phi_norm="strip_fraction")):
+        params = DescriptorParams(tops2=tp)
+        s = slice_cloud(pts, params.slices)
+        strip = np.searchsorted(DiagramParams().columns(), s.x, side="left")
+        n = min(s.n_layers, 7)
+        c = color_matrices(s.layer, strip, colors, pal, n, 31, tp)
+        np.testing.assert_array_equal(compute_descriptors(pts, colors, pal, params, test_time=True).embeddings,
+                                      np.swapaxes(c, 1, 2))
+        np.testing.assert_array_equal(tops2_embeddings(pts, colors, pal, params), np.swapaxes(c, 1, 2))
+    with pytest.raises(ConfigError, match="tops2.delta"):
+        Tops2Params(delta="none")

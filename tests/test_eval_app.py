@@ -287,12 +287,10 @@ def test_every_ablation_composes(name):
     assert cfg["ablation"] == name
     build_params(EvalParams, cfg["eval"], "eval")
     colornet_params(cfg["colornet"])
-    if name in ("no_object_unity", "tops2_no_delta"):  # the switch does not exist: the run fails naming it
-        with pytest.raises(ConfigError, match="occlusion_flip|delta"):
-            describe_params(cfg["descriptor"])
-        return
     d = describe_params(cfg["descriptor"])
-    expect = {"sigma2_005": lambda: d.descriptors.tops2.strip_width == 0.05,
+    expect = {"no_object_unity": lambda: d.view.occlusion_flip is False and cfg["eval"]["layer_source"] == "max",
+              "tops2_no_delta": lambda: d.descriptors.tops2.delta == "identity",
+              "sigma2_005": lambda: d.descriptors.tops2.strip_width == 0.05,
               "sigma2_010": lambda: d.descriptors.tops2.strip_width == 0.1,
               "phi_slice_fraction": lambda: d.descriptors.tops2.phi_norm == "slice_fraction",
               "reference_descriptors": lambda: d.cloud.boundary_compat and d.view.obb == "open3d"
@@ -308,6 +306,73 @@ def test_every_ablation_composes(name):
               "best_checkpoint": lambda: cfg["expect_weights"] == "best",
               "thor2": lambda: cfg["eval"]["fusion"] == "final" and len(cfg["eval"]["methods"]) == 3}
     assert expect[name]()
+    assert set(expect) == set(ABLATIONS)
+
+
+#: ablations that change only the evaluation (or test-time descriptors): they run with the library of ``setup``
+EVAL_ONLY = ("thor", "m2_only", "thor2", "fusion_per_set", "fusion_mean", "no_rule_codes", "no_object_unity")
+#: the others need a library trained with their settings; the default suite trains one for tops2_no_delta
+#: (colour-network ablations build real 16 / 64-level networks: slow)
+OWN_LIBRARY_FAST = ("tops2_no_delta",)
+
+
+def _tiny_library(setup, eval_cfg, root: Path, weights: str = "last") -> Path:
+    """A library trained on ``setup``'s views with the descriptor / colour-network settings of ``eval_cfg``:
+    both families, the three view sets, L = 1 only, one epoch (evaluations then use L = 1)."""
+    from omegaconf import OmegaConf
+
+    from thor2exp.models.app import run_train
+
+    cfg = compose_cfg("train_app", [f"dataset.root={setup['base'] / 'views'}", f"cache_dir={setup['cache']}",
+                                    f"library_dir={root / 'lib'}", "progress=false", "train.epochs=1",
+                                    "batch_size=64", "layers=[1]", f"train.weights={weights}"])
+    cfg.descriptor = OmegaConf.create(OmegaConf.to_container(eval_cfg.descriptor))
+    cfg.colornet = OmegaConf.create(OmegaConf.to_container(eval_cfg.colornet))
+    run_train(cfg, root / "train_run")
+    return root / "lib"
+
+
+def _run_ablation(setup, name, tmp_path):
+    from thor2exp.eval.app import run_eval
+
+    overrides = [f"ablation={name}", "figures=false"]
+    if name.startswith("colornet_"):  # the ablation's own grid, not the small test network's
+        over = [o for o in eval_over(setup, *overrides) if not o.startswith("colornet.grid_levels")]
+    else:
+        over = eval_over(setup, *overrides)
+    cfg = compose_cfg("eval_app", over)
+    if name not in EVAL_ONLY:
+        lib = _tiny_library(setup, cfg, tmp_path, "best" if name == "best_checkpoint" else "last")
+        cfg = compose_cfg("eval_app", [o for o in over if not o.startswith("library=")] + [f"library={lib}"])
+    s = run_eval(cfg, tmp_path / "run")
+    doc = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert s["evaluated"] >= 1 and doc["counts"]["evaluated"] == s["evaluated"]
+    assert doc["keys"]["eval"]["descriptor_key"] == doc["keys"][sorted(set(doc["keys"]) - {"eval"})[0]][
+        "descriptor_key"]
+    return s, doc
+
+
+@pytest.mark.parametrize("name", EVAL_ONLY + OWN_LIBRARY_FAST)
+def test_ablation_runs_through_the_evaluation(setup, tmp_path, name):
+    s, doc = _run_ablation(setup, name, tmp_path)
+    methods = {"thor": ["thor"], "m2_only": ["m2_only"]}.get(name, ["thor", "m2_only", "thor2"])
+    assert sorted(doc["methods"]) == sorted(methods)
+    if name == "no_object_unity":  # new test descriptors (a new cache entry), the library's key still fits
+        meta = json.loads((Path(s["cache"]) / "meta.json").read_text())
+        assert meta["config"]["describe"]["view"]["occlusion_flip"] is False
+        assert s["prepare"]["units_computed"] >= 1 and doc["settings"]["layer_source"] == "max"
+    if name == "tops2_no_delta":  # the default library is refused: its descriptor key names Delta
+        from thor2exp.eval.app import run_eval
+
+        with pytest.raises(ConfigError, match="descriptor key mismatch"):
+            run_eval(compose_cfg("eval_app", eval_over(setup, f"ablation={name}", "figures=false")),
+                     tmp_path / "refused")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(set(ABLATIONS) - set(EVAL_ONLY) - set(OWN_LIBRARY_FAST)))
+def test_ablation_with_its_own_library_runs_through_the_evaluation(setup, tmp_path, name):
+    _run_ablation(setup, name, tmp_path)
 
 
 def test_multirun_ablations_and_sigint(setup, tmp_path):

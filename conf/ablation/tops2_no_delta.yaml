@@ -1,8 +1,6 @@
 # @package _global_
-# Spec §8.1 / A9: TOPS2 with Delta = identity (E^i = C^i^T, no colour similarity).
-# NOT RUNNABLE YET: neither DescriptorParams.tops2 nor ColorNetworkParams has a Delta switch, so this file sets the
-# missing key descriptor.descriptors.tops2.delta and the run fails naming it instead of silently evaluating the
-# default descriptors.
+# Spec §8.1 / A9: TOPS2 with Delta = identity (E^i = C^i^T, no colour similarity). New descriptors for training
+# and test (new cache entries, a new M2 library: a library trained with Delta is refused by its descriptor key).
 ablation: tops2_no_delta
 descriptor:
   descriptors:

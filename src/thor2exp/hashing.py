@@ -11,9 +11,24 @@ from typing import Any, Iterable
 import numpy as np
 
 
+#: Name of the optional class attribute of a parameter dataclass listing fields that were added after cache keys
+#: built from it existed: such a field is left out of the canonical form while it holds its declared default, so
+#: every key made before the field existed stays valid; any other value enters the key as usual.
+KEY_OPTIONAL_FIELDS = "KEY_OPTIONAL_FIELDS"
+
+
+def _omitted(obj: Any, f: dataclasses.Field) -> bool:
+    if f.name not in getattr(type(obj), KEY_OPTIONAL_FIELDS, ()):
+        return False
+    if f.default is dataclasses.MISSING:
+        raise TypeError(f"{type(obj).__name__}.{f.name} is listed in {KEY_OPTIONAL_FIELDS} but has no plain default")
+    v = getattr(obj, f.name)
+    return type(v) is type(f.default) and v == f.default
+
+
 def _canonical(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: _canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj) if not _omitted(obj, f)}
     if isinstance(obj, dict):
         return {str(k): _canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
     if isinstance(obj, (list, tuple)):

@@ -89,6 +89,15 @@ def _procedural_groups(objects_cfg: Mapping[str, Any]) -> dict[str, str]:
     return {o.name: str(o.info["shape_group"]) for o in procedural_objects(int(objects_cfg.get("seed", 0)))}
 
 
+def _training_descriptor(descriptor: Any) -> Any:
+    """The descriptor config as training uses it: without ``view.occlusion_flip`` (test time only), so the
+    ``no_object_unity`` ablation reuses the library trained with the default descriptors."""
+    if not isinstance(descriptor, Mapping) or not isinstance(descriptor.get("view"), Mapping):
+        return descriptor
+    view = {k: v for k, v in descriptor["view"].items() if k != "occlusion_flip"}
+    return dict(descriptor, view=view)
+
+
 def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     """Run (or skip) every stage of the composed pipeline; write and return ``run_summary.json``."""
     from .color.app import run_colornet
@@ -152,7 +161,8 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
 
     ts = dict(c["train_stage"])
     render_cfg = c.get("render") or {}
-    lib_key = stable_hash("library-v1", render_cfg.get("objects"), render_cfg.get("views"), c.get("descriptor"),
+    lib_key = stable_hash("library-v1", render_cfg.get("objects"), render_cfg.get("views"),
+                          _training_descriptor(c.get("descriptor")),
                           c.get("colornet"), c.get("model"), c.get("train"), c.get("split"),
                           {k: ts[k] for k in ("family", "view_set", "layers", "batch_size")}, length=12)
     library_dir = data_root / "library" / lib_key / f"seed{seed}"

@@ -101,6 +101,18 @@ def _descriptor_arrays(descs: list[Any], with_embeddings: bool) -> dict[str, np.
 # ----------------------------------------------------------------------------------------------------------
 
 
+def _training_describe(describe: Any) -> Any:
+    """The describe parameters as the training path uses them: ``view.occlusion_flip`` (test time only; a
+    synthetic view is never flipped) at its default, so the ``no_object_unity`` ablation reuses the training
+    descriptors."""
+    import dataclasses
+
+    view = getattr(describe, "view", None)
+    if view is not None and dataclasses.is_dataclass(view) and hasattr(view, "occlusion_flip"):
+        return dataclasses.replace(describe, view=dataclasses.replace(view, occlusion_flip=True))
+    return describe
+
+
 class SyntheticDescriptorStage(_LazyStage):
     """Descriptors of the synthetic view library, one per (object, azimuth, polar, flip).
 
@@ -162,7 +174,7 @@ class SyntheticDescriptorStage(_LazyStage):
 
         lib = self.library()
         objs = self._objects()
-        config = {"describe": self.describe, "objects": [o.name for o in objs],
+        config = {"describe": _training_describe(self.describe), "objects": [o.name for o in objs],
                   "view_set": self.view_set, "dtype": np.dtype(DESCRIPTOR_DTYPE).name}
         vs = lib.view_set(self.view_set)
         azimuths, polars = sorted(vs.azimuths), sorted(vs.polars)

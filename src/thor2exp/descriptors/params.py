@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -25,6 +26,7 @@ PH0_ESSENTIAL = ("drop", "bbox_diagonal")
 IMAGE_BACKENDS = ("table", "persim", "gudhi")
 PLACEMENTS = ("absolute", "left")
 PHI_NORMS = ("none", "slice_fraction", "strip_fraction")
+DELTAS = ("network", "identity")
 
 
 def _check_choice(where: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -167,16 +169,24 @@ class Tops2Params:
       first occupied strip is row 0).
     * ``phi_norm``: ``"none"`` (literal point counts, the paper), ``"slice_fraction"`` (C^i divided by the slice's
       point count) or ``"strip_fraction"`` (each Φ^j divided by its strip's point count), A12.
+    * ``delta``: the similarity matrix of E^i = (C^i Δ)ᵀ: ``"network"`` (the colour network's Δ, THOR2 §II-B,
+      A9) or ``"identity"`` (Δ = I, so E^i = C^iᵀ: the raw strip colour counts, no colour similarity; the
+      ``tops2_no_delta`` ablation).
     """
+
+    #: fields left out of cache keys at their default (added after keys existed; :mod:`thor2exp.hashing`)
+    KEY_OPTIONAL_FIELDS: ClassVar[tuple[str, ...]] = ("delta",)
 
     strip_width: float = 0.025
     placement: str = "absolute"
     phi_norm: str = "none"
+    delta: str = "network"
 
     def __post_init__(self) -> None:
         _check_positive("tops2.strip_width", self.strip_width)
         _check_choice("tops2.placement", self.placement, PLACEMENTS)
         _check_choice("tops2.phi_norm", self.phi_norm, PHI_NORMS)
+        _check_choice("tops2.delta", self.delta, DELTAS)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ For slice i (the same slices as TOPS, A20) and strip j (σ2-wide x strips, ceili
 columns on the same rounded x, A10), the colour vector Φ^j ∈ R^{n_c} sums, over the strip's points, the
 point's φ row (unit mass spread over the colour regions containing its colour; a zero row for a colour in no
 region). The colour matrix C^i (n_s_max × n_c) holds Φ^j in row j (absolute placement, A11; zero rows for empty
-strips), and the embedding is E^i = (C^i Δ)ᵀ (n_c × n_s_max). Φ normalisation options: A12.
+strips), and the embedding is E^i = (C^i Δ)ᵀ (n_c × n_s_max), or E^i = C^iᵀ with ``tops2.delta="identity"``
+(the ``tops2_no_delta`` ablation). Φ normalisation options: A12.
 
 Speed: the palette maps each colour to a *set id* (the set of regions containing it), and ``set_phi`` holds one
 φ row per set. C is then a (cell × present set) count matrix — one ``np.bincount`` — times the present sets'
@@ -168,15 +169,22 @@ def color_matrices(layer: np.ndarray, strip: np.ndarray, colors: np.ndarray, pal
     return _strip_rows(layer, strip, colors, palette, n_layers, n_strips, None, params)
 
 
+def _right(delta: np.ndarray, params: Tops2Params) -> np.ndarray | None:
+    """The right factor of E^i = (C^i Δ)ᵀ: Δ, or None (no product: E^i = C^iᵀ) for ``delta="identity"``."""
+    return None if params.delta == "identity" else delta
+
+
 def color_embeddings(layer: np.ndarray, strip: np.ndarray, colors: np.ndarray, palette: Palette,
                      n_layers: int, n_strips: int, params: Tops2Params) -> np.ndarray:
     """E^i = (C^i Δ)ᵀ for slices 0 … n_layers − 1: (n_layers, n_c, n_strips) float64 (THOR2 eq. for E).
 
     Same arguments as :func:`color_matrices`; equal to ``embeddings_from_matrices(color_matrices(...), Δ)`` up
-    to rounding (the product is associated in the cheaper order).
+    to rounding (the product is associated in the cheaper order). With ``params.delta="identity"``: exactly
+    the transposed colour matrices C^iᵀ.
     """
     delta, set_phi = palette_arrays(palette)
-    m = _strip_rows(layer, strip, colors, palette, n_layers, n_strips, delta, params, set_phi=set_phi)
+    m = _strip_rows(layer, strip, colors, palette, n_layers, n_strips, _right(delta, params), params,
+                    set_phi=set_phi)
     return np.ascontiguousarray(np.swapaxes(m, 1, 2))
 
 
@@ -185,8 +193,8 @@ def color_embeddings_cells(layer: np.ndarray, cell: np.ndarray, colors: np.ndarr
     """:func:`color_embeddings` given ``cell = layer * n_strips + strip`` instead of the strips (same result);
     ``all_kept``: every layer is known to be < n_layers."""
     delta, set_phi = palette_arrays(palette)
-    m = _strip_rows(layer, None, colors, palette, n_layers, n_strips, delta, params, cell=cell, set_phi=set_phi,
-                    all_kept=all_kept)
+    m = _strip_rows(layer, None, colors, palette, n_layers, n_strips, _right(delta, params), params, cell=cell,
+                    set_phi=set_phi, all_kept=all_kept)
     return np.ascontiguousarray(np.swapaxes(m, 1, 2))
 
 

@@ -3,7 +3,10 @@ the check that a library was trained on the descriptors being evaluated.
 
 ``descriptor key`` here = a hash of the descriptor-defining parameters (``descriptor.descriptors`` and
 ``descriptor.view``: slicing, diagrams, images, TOPS2, layers, view normalisation); the cloud / synthetic /
-facts settings differ by design between the training views and the test frames. The library side is read from
+facts settings differ by design between the training views and the test frames, and so does
+``view.occlusion_flip`` (the training path never flips), which is left out. A field added after keys existed
+(``KEY_OPTIONAL_FIELDS`` of its dataclass, e.g. ``tops2.delta``) is left out while it holds its default, so the
+keys of libraries trained before it existed stay valid. The library side is read from
 the training cache entry each model records (``cache_path``/meta.json), the evaluation side from the evaluation
 cache entry; the colour-network key is compared as recorded.
 """
@@ -41,10 +44,57 @@ def resolve_library_dir(path: str | Path) -> Path:
     return p
 
 
+#: (block path, field) of the descriptor parameters that are not part of the descriptor key at all: test-time only.
+_TEST_TIME_ONLY = ((("view",), "occlusion_flip"),)
+
+
+def _optional_defaults() -> list[tuple[tuple[str, ...], str, Any]]:
+    """(block path, field, default) of every ``KEY_OPTIONAL_FIELDS`` entry of the descriptor-defining blocks."""
+    import dataclasses
+
+    from ..descriptors.params import DescriptorParams
+    from ..geometry import ViewParams
+
+    out = []
+
+    def walk(cls: type, path: tuple[str, ...]) -> None:
+        for f in dataclasses.fields(cls):
+            if f.name in getattr(cls, "KEY_OPTIONAL_FIELDS", ()):
+                out.append((path, f.name, f.default))
+            if f.default_factory is not dataclasses.MISSING:  # a nested parameter block
+                sub = f.default_factory()
+                if dataclasses.is_dataclass(sub):
+                    walk(type(sub), path + (f.name,))
+
+    walk(DescriptorParams, ("descriptors",))
+    walk(ViewParams, ("view",))
+    return out
+
+
+def _key_blocks(describe: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``descriptors`` and ``view`` blocks of a JSON DescribeParams as they enter the descriptor key."""
+    blocks = {"descriptors": json.loads(json.dumps(describe["descriptors"])), "view": dict(describe["view"])}
+
+    def drop(path: tuple[str, ...], name: str, only_if: Any = None, always: bool = False) -> None:
+        d: Any = blocks
+        for p in path:
+            d = d.get(p) if isinstance(d, dict) else None
+        if isinstance(d, dict) and name in d and (always or d[name] == only_if):
+            del d[name]
+
+    for path, name in _TEST_TIME_ONLY:
+        drop(path, name, always=True)
+    for path, name, default in _optional_defaults():
+        drop(path, name, only_if=default)
+    return blocks
+
+
 def descriptor_key_of(describe: Mapping[str, Any]) -> str:
-    """The descriptor key of a (JSON view of) DescribeParams: its ``descriptors`` and ``view`` blocks."""
+    """The descriptor key of a (JSON view of) DescribeParams: its ``descriptors`` and ``view`` blocks (without
+    the test-time-only ``view.occlusion_flip``, and without optional fields at their defaults)."""
     try:
-        return stable_hash("thor2exp.descriptor", describe["descriptors"], describe["view"], length=16)
+        b = _key_blocks(describe)
+        return stable_hash("thor2exp.descriptor", b["descriptors"], b["view"], length=16)
     except KeyError as e:
         raise ConfigError(f"descriptor parameters without the {e} block; the cache entry is from another "
                           f"version, rebuild it") from None

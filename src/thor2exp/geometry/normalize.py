@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -58,7 +59,14 @@ class ViewParams:
     * ``erode_size``, ``threshold``: the square erosion kernel (11) and the inverse binary threshold (127).
     * ``tilt``: the final rotation angle about y in radians (THOR: Ry(−π/4), the paper's α).
     * ``flip_step``: the need-to-flip grid step in scaled units (0.01, §6.3 step 11).
+    * ``occlusion_flip``: apply the Rz(π) occlusion flip when the need-to-flip test says so (THOR: true, §6.3
+      step 12). ``false`` (the ``no_object_unity`` ablation) still runs the test, and reports its outcome as
+      ``need_to_flip`` (which the layer rule reads), but never turns the cloud. Test time only: the training
+      path has no occlusion flip, so this is not part of the descriptor key a library is checked against.
     """
+
+    #: fields left out of cache keys at their default (added after keys existed; :mod:`thor2exp.hashing`)
+    KEY_OPTIONAL_FIELDS: ClassVar[tuple[str, ...]] = ("occlusion_flip",)
 
     scale: float = 2.5
     order: str = "code"
@@ -70,8 +78,11 @@ class ViewParams:
     threshold: int = 127
     tilt: float = -math.pi / 4
     flip_step: float = 0.01
+    occlusion_flip: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.occlusion_flip, bool):
+            raise ConfigError(f"view.occlusion_flip={self.occlusion_flip!r} must be true or false (THOR: true).")
         for name in ("scale", "raster_below", "raster_above", "flip_step"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
@@ -103,7 +114,8 @@ class AlignedObject:
     boundary:
         (N,) bool occlusion flags (all False for synthetic views).
     need_to_flip:
-        Whether the Rz(π) occlusion flip was applied (§6.3 step 11).
+        The need-to-flip test's outcome (§6.3 step 11); the Rz(π) flip was applied iff this and
+        ``ViewParams.occlusion_flip``.
     flip_counts:
         (boundary points at the low-x end, at the high-x end) that decided ``need_to_flip``.
     flat:
@@ -498,7 +510,7 @@ def align_object(cloud: ObjectCloud, params: ViewParams = ViewParams()) -> Align
     """Test-time alignment of one object cloud (spec §6.3 steps 9-14).
 
     ``cloud``: metric camera-frame :class:`ObjectCloud`. Steps: markers appended; VN core (metres, or scaled
-    first with ``order="scale_first"``); ×σ_s; need-to-flip and Rz(π); T; orientCamBottom; copy as ``flat``;
+    first with ``order="scale_first"``); ×σ_s; need-to-flip and Rz(π) (not with ``occlusion_flip=False``); T; orientCamBottom; copy as ``flat``;
     Ry(tilt); T. Returns the final object rows (scaled units, min 0) and ``T(flat)`` for the view facts.
 
     Every rotation after the VN also turns about the (scaled) centroid of all rows and T only translates, so the
@@ -518,7 +530,7 @@ def align_object(cloud: ObjectCloud, params: ViewParams = ViewParams()) -> Align
     if post != 1.0:
         x *= post
     flip, low, high = need_to_flip(x[:, None], cloud.boundary, params.flip_step)
-    if flip:
+    if flip and params.occlusion_flip:
         r = rot_z(math.pi) @ r
     z = d @ r[2]
     z += c[2]
