@@ -46,6 +46,40 @@ def test_stable_hash_is_order_and_type_stable():
     assert canonical_json(-0.0) != canonical_json(0.0)
 
 
+def test_optional_fields_keep_old_keys():
+    """A KEY_OPTIONAL_FIELDS field at its default is left out of cache keys and descriptor keys (keys made before
+    it existed stay valid); another value enters them. view.occlusion_flip is never in the descriptor key (test
+    time only), so a library trained with the default fits an evaluation without the flip."""
+    import dataclasses
+
+    from thor2exp.cache.core import jsonable
+    from thor2exp.describe import DescribeParams
+    from thor2exp.descriptors import DescriptorParams, Tops2Params
+    from thor2exp.eval.library import descriptor_key_of
+    from thor2exp.geometry import ViewParams
+
+    @dataclasses.dataclass(frozen=True)
+    class Old:
+        a: int = 1
+
+    @dataclasses.dataclass(frozen=True)
+    class New:
+        KEY_OPTIONAL_FIELDS = ("b",)
+        a: int = 1
+        b: str = "x"
+
+    assert canonical_json(New()) == canonical_json(Old()) and canonical_json(New(b="y")) != canonical_json(Old())
+    assert "delta" not in canonical_json(Tops2Params()) and "identity" in canonical_json(Tops2Params(delta="identity"))
+    old = jsonable(DescribeParams())
+    del old["view"]["occlusion_flip"], old["descriptors"]["tops2"]["delta"]  # as written before the fields existed
+    key = descriptor_key_of(old)
+    assert descriptor_key_of(jsonable(DescribeParams())) == key
+    assert descriptor_key_of(jsonable(DescribeParams(view=ViewParams(occlusion_flip=False)))) == key
+    assert descriptor_key_of(jsonable(DescribeParams(
+        descriptors=DescriptorParams(tops2=Tops2Params(delta="identity"))))) != key
+    assert descriptor_key_of(jsonable(DescribeParams(view=ViewParams(scale=2.0)))) != key
+
+
 def test_intrinsics_backproject_and_validation():
     k = Intrinsics.uwis()
     p = k.backproject(np.array([k.cy]), np.array([k.cx + k.fx]), np.array([2.0]))

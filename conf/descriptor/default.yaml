@@ -24,6 +24,8 @@ view:                       # §3.2 view normalisation, §6.3 final transforms
   threshold: 127
   tilt: -0.7853981633974483 # Ry(-pi/4), the paper's alpha (radians)
   flip_step: 0.01           # need-to-flip grid (scaled units)
+  # occlusion_flip: true    # Rz(pi) when need-to-flip (§6.3 step 12); false = ablation no_object_unity. Left unset
+                            # here so the keys of runs made before the switch existed stay the same.
 synthetic:                  # §2.3 (proposal), §3.1, §4.1 training views
   backprojection: metric    # metric | authors (§2.1 compat for THOR's own depth-buffer renders)
   voxel_size: 0.01          # scaled units, after x2.5
@@ -63,5 +65,6 @@ descriptors:                # thor2exp.descriptors.DescriptorParams (§4.2-§4.5
     strip_width: 0.025
     placement: absolute
     phi_norm: none
+    # delta: network        # Delta of E = (C Delta)^T; identity = ablation tops2_no_delta (unset: keys unchanged)
   max_layers: 7             # every ObjectDescriptor is padded to this many layers
 compute_facts: true
