@@ -72,3 +72,17 @@ class RandomThorLibrary:
         with self.torch.inference_mode():
             return self.models[(family, view_set, layers)].predict_proba(self.torch.from_numpy(
                 np.ascontiguousarray(x, dtype=np.float32))).numpy()
+
+    def model_library(self):
+        """The same models as a :class:`thor2exp.models.library.ModelLibrary` (in memory, not written), for the
+        project's own :class:`thor2exp.eval.library.LibraryPredictor`."""
+        from pathlib import Path
+
+        from thor2exp.models.library import LoadedModel, ModelLibrary
+
+        root = Path("random-library")
+        models = {k: LoadedModel(m, {"class_names": list(self.class_names), "family": k[0], "view_set": k[1],
+                                     "layers": k[2], "per_layer_dim": self.dims[k[0]]},
+                                 root / k[0] / k[1] / f"L{k[2]}")
+                  for k, m in self.models.items()}
+        return ModelLibrary(root, models)

@@ -311,9 +311,9 @@ def test_every_ablation_composes(name):
 
 #: ablations that change only the evaluation (or test-time descriptors): they run with the library of ``setup``
 EVAL_ONLY = ("thor", "m2_only", "thor2", "fusion_per_set", "fusion_mean", "no_rule_codes", "no_object_unity")
-#: the others need a library trained with their settings; the default suite trains one for tops2_no_delta
-#: (colour-network ablations build real 16 / 64-level networks: slow)
-OWN_LIBRARY_FAST = ("tops2_no_delta",)
+#: the others need a library trained with their settings; the default suite trains one for these two (the
+#: colour-network ablations build real 16 / 64-level networks: slow)
+OWN_LIBRARY_FAST = ("tops2_no_delta", "best_checkpoint")
 
 
 def _tiny_library(setup, eval_cfg, root: Path, weights: str = "last") -> Path:
@@ -361,10 +361,11 @@ def test_ablation_runs_through_the_evaluation(setup, tmp_path, name):
         meta = json.loads((Path(s["cache"]) / "meta.json").read_text())
         assert meta["config"]["describe"]["view"]["occlusion_flip"] is False
         assert s["prepare"]["units_computed"] >= 1 and doc["settings"]["layer_source"] == "max"
-    if name == "tops2_no_delta":  # the default library is refused: its descriptor key names Delta
+    if name in OWN_LIBRARY_FAST:  # the default library is refused (its descriptor key / its last-epoch weights)
         from thor2exp.eval.app import run_eval
 
-        with pytest.raises(ConfigError, match="descriptor key mismatch"):
+        why = {"tops2_no_delta": "descriptor key mismatch", "best_checkpoint": r"expect_weights=best.*\['last'\]"}
+        with pytest.raises(ConfigError, match=why[name]):
             run_eval(compose_cfg("eval_app", eval_over(setup, f"ablation={name}", "figures=false")),
                      tmp_path / "refused")
 

@@ -134,6 +134,41 @@ def test_predict_sets_groups_by_set_and_layer():
     assert np.isnan(sp.probs[1, 1]).all() and np.isfinite(sp.probs[0]).all()
 
 
+def test_one_forward_pass_per_family_set_and_layer_across_slots():
+    """A (set, L) chosen as set a by some objects and as set b by others is one forward pass, and every result
+    lands in its object's slot; the passes of both families go to predict_many together when it exists."""
+    from thor2exp.eval.decision import predict_families
+
+    # side/7 is slot 1 of rows 0, 3 and slot 0 of row 2; front/7 slot 0 of rows 0, 3, slot 1 of row 4
+    plan = DecisionPlan.from_arrays([[0, 1], [2, -1], [1, 2], [0, 1], [2, 0]], [7, 7, 7, 7, 7],
+                                    [11, 21, 12, 11, 4])
+    rng = np.random.default_rng(0)
+    x = np.zeros((5, 14), np.float32)
+    x[:, 0] = rng.integers(0, 3, 5)
+    x[:, 1] = rng.random(5) * 0.5 + 0.4
+    pr = FakePredictor()
+    sp = predict_sets(pr, "m1", x, plan)
+    assert sorted(pr.calls) == [("m1", "front", 7, 3), ("m1", "side", 7, 3), ("m1", "top", 7, 3)]
+    ref = FakePredictor().predict("m1", "front", 7, x)  # the fake's output depends only on the row
+    for r in range(5):
+        for slot in (0, 1):
+            if plan.sets[r, slot] >= 0:
+                np.testing.assert_array_equal(sp.probs[r, slot], ref[r])
+            else:
+                assert np.isnan(sp.probs[r, slot]).all()
+
+    class Many(FakePredictor):
+        def predict_many(self, requests):
+            self.batches = [(f, vs, lay, len(xx)) for f, vs, lay, xx in requests]
+            return [self.predict(*r) for r in requests]
+
+    pm = Many()
+    out = predict_families(pm, {"m1": x, "m2": x}, plan, ("m1", "m2"))
+    assert len(pm.batches) == 6 and {b[0] for b in pm.batches} == {"m1", "m2"}
+    np.testing.assert_array_equal(out["m1"].probs, sp.probs)
+    np.testing.assert_array_equal(out["m2"].probs, sp.probs)
+
+
 def test_view_layers_accessor_and_plan():
     old = SimpleNamespace(layers=7, model_sets=("front", "side"), return_code=11)
     new = SimpleNamespace(layers=3, model_sets=("top",), return_code=21)

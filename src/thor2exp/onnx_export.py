@@ -87,19 +87,24 @@ def export_onnx(library_dir: str | Path, check_rows: int = 64, atol: float = 1e-
 
 
 class OnnxPredictor:
-    """:class:`~thor2exp.eval.decision.Predictor` over a library's ``model.onnx`` files (onnxruntime, 1 thread)."""
+    """:class:`~thor2exp.eval.decision.Predictor` over a library's ``model.onnx`` files (onnxruntime, 1 thread per
+    session). ``threads``: sessions of different models run concurrently on that many Python threads
+    (:meth:`predict_many`; onnxruntime releases the GIL in ``run``), as :class:`~thor2exp.eval.library.LibraryPredictor`.
+    Every session is created here, once, so no frame pays for building one."""
 
-    def __init__(self, library: Any):
-        from .eval.library import LibraryPredictor
+    def __init__(self, library: Any, threads: int = 1):
+        from .eval.library import LibraryPredictor, make_pool
 
         meta = LibraryPredictor(library)  # the class list / dims checks, one implementation
         self.library, self.class_names, self._meta = library, meta.class_names, meta
         self.max_layers, self.families = meta.max_layers, meta.families
-        self._sessions: dict[tuple[str, str, int], Any] = {}
         missing = [str(Path(library[k].path)) for k in library if not (Path(library[k].path) / ONNX_FILE).is_file()]
         if missing:
             raise ConfigError(f"backend onnx: no {ONNX_FILE} in {missing[:3]} ({len(missing)} model folders); run "
                               f"thor2exp.onnx_export.export_onnx on the library first")
+        self._sessions: dict[tuple[str, str, int], Any] = {k: _session(Path(library[k].path) / ONNX_FILE)
+                                                           for k in library}
+        self._pool = make_pool(threads, "thor2exp-onnx")
 
     def per_layer_dim(self, family: str) -> int:
         return self._meta.per_layer_dim(family)
@@ -108,8 +113,17 @@ class OnnxPredictor:
         return self._meta.has(family, view_set, layers)
 
     def predict(self, family: str, view_set: str, layers: int, x: np.ndarray) -> np.ndarray:
-        key = (family, view_set, int(layers))
-        s = self._sessions.get(key)
-        if s is None:
-            s = self._sessions[key] = _session(Path(self.library[key].path) / ONNX_FILE)
+        s = self._sessions[(family, view_set, int(layers))]
         return s.run(["p"], {"x": np.ascontiguousarray(x, dtype=np.float32)})[0]
+
+    def predict_many(self, requests: list[tuple[str, str, int, np.ndarray]]) -> list[np.ndarray]:
+        """``predict`` of each (family, view_set, layers, x), concurrently on ``threads`` threads."""
+        from .eval.library import run_requests
+
+        return run_requests(self.predict, requests, self._pool)
+
+    def close(self) -> None:
+        self._meta.close()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None

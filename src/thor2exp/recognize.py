@@ -15,7 +15,7 @@ No Hydra at inference. The pieces are the project's own, one implementation each
 * the X_L rows: the cached descriptors' float32 (``DESCRIPTOR_DTYPE``) and
   :func:`~thor2exp.descriptors.features.layer_features`, as the evaluation's DataModule builds them;
 * the plan, the models and the decision: :func:`thor2exp.eval.evaluate.plan_views`,
-  :func:`thor2exp.eval.decision.predict_sets` and :func:`~thor2exp.eval.decision.decide_methods` on the frame's
+  :func:`thor2exp.eval.decision.predict_families` and :func:`~thor2exp.eval.decision.decide_methods` on the frame's
   objects (the functions ``thor2-eval`` calls on a whole dataset), through
   :class:`~thor2exp.eval.library.LibraryPredictor`.
 
@@ -32,6 +32,7 @@ not fit together, ``no_model``, ``worker_died``). A dead describer worker is rep
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -195,7 +196,8 @@ class Recognizer:
     def load(cls, path: str | Path, method: str = "thor2", *, workers: int = 1, fusion: str = "final",
              layer_source: str = "view", rules: Mapping[str, Any] | None = None,
              describe: Mapping[str, Any] | None = None, colornet_dir: str | Path | None = None,
-             start_method: str = "spawn", backend: str = "torch") -> "Recognizer":
+             start_method: str = "spawn", backend: str = "torch", model_threads: int | None = None,
+             torch_threads: int | None = 1) -> "Recognizer":
         """A recogniser over ``path`` (a thor2-train run folder or its library folder).
 
         ``method``: thor | m2_only | thor2; ``fusion`` / ``layer_source``: as ``eval.*`` of thor2-eval;
@@ -203,7 +205,11 @@ class Recognizer:
         overriding the library's (their ``descriptors`` / ``view`` blocks must give the library's descriptor key);
         ``colornet_dir``: a folder holding the colour network ``<key>/``; ``workers``: describer processes;
         ``backend``: ``torch`` (the safetensors weights) or ``onnx`` (the ``model.onnx`` files written by
-        :func:`thor2exp.onnx_export.export_onnx`, run by onnxruntime).
+        :func:`thor2exp.onnx_export.export_onnx`, run by onnxruntime); ``model_threads``: forward passes of
+        different models run concurrently on that many threads (default: 2, or 1 on a one-core machine; the
+        describer's workers are idle then); ``torch_threads``: ``torch.set_num_threads`` for this process (default
+        1: a frame's passes have a few rows each, where torch's own threads only add synchronisation; measured in
+        docs/recognize.md), None leaves torch's setting alone.
         """
         from .data.datamodules import describe_params
         from .describer import FrameDescriber
@@ -213,15 +219,23 @@ class Recognizer:
         from .models.library import ModelLibrary
 
         params = EvalParams(methods=(method,), fusion=fusion, layer_source=layer_source)
+        if model_threads is None:
+            model_threads = min(2, os.cpu_count() or 1)
+        if backend not in ("torch", "onnx"):
+            raise ConfigError(f"backend={backend!r}: torch or onnx")
+        if torch_threads is not None:
+            if isinstance(torch_threads, bool) or not isinstance(torch_threads, int) or torch_threads < 1:
+                raise ConfigError(f"torch_threads={torch_threads!r}: a positive integer, or None to leave torch alone")
+            import torch
+
+            torch.set_num_threads(torch_threads)
         lib = ModelLibrary.load(resolve_library_dir(path))
         if backend == "torch":
-            predictor = LibraryPredictor(lib)
-        elif backend == "onnx":
+            predictor = LibraryPredictor(lib, threads=model_threads)
+        else:
             from .onnx_export import OnnxPredictor
 
-            predictor = OnnxPredictor(lib)
-        else:
-            raise ConfigError(f"backend={backend!r}: torch or onnx")
+            predictor = OnnxPredictor(lib, threads=model_threads)
         for f in params.families:
             predictor.per_layer_dim(f)  # the library holds the family (the error names it)
         desc, where = (dict(describe), "describe=") if describe is not None else _describe_json(lib, params.families)
@@ -251,6 +265,9 @@ class Recognizer:
 
     def close(self) -> None:
         self.describer.close()
+        close = getattr(self.predictor, "close", None)
+        if close is not None:
+            close()
 
     def __enter__(self) -> "Recognizer":
         return self
@@ -280,7 +297,7 @@ class Recognizer:
         :class:`Recognition`); :attr:`last_timing` holds the stage times of this call (seconds)."""
         from .data.stages import DESCRIPTOR_DTYPE
         from .descriptors.features import layer_features
-        from .eval.decision import PATHS, VIEW_SETS, decide_methods, predict_sets
+        from .eval.decision import PATHS, VIEW_SETS, decide_methods, predict_families
         from .eval.evaluate import plan_views
 
         t0 = time.perf_counter()
@@ -311,8 +328,7 @@ class Recognizer:
             plan = plan_views([d.view for d in objs], self.params, self.max_layers)
             t2 = time.perf_counter()
             probs, ok = {}, np.ones(len(objs), dtype=bool)
-            for f in self.families:
-                sp = predict_sets(self.predictor, f, x[f], plan)
+            for f, sp in predict_families(self.predictor, x, plan, self.families).items():
                 probs[f], ok = sp.probs, ok & sp.available
             t3 = time.perf_counter()
             keep = np.flatnonzero(ok)

@@ -67,7 +67,8 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         predictor.per_layer_dim(f)  # the library must hold the family (error names it)
     want_w = c.get("expect_weights")
     if want_w is not None:
-        have = sorted({str(lib[k].info.get("weights")) for k in lib})
+        # the recipe's selection (model.json's top-level "weights" names the weights file, see models.library)
+        have = sorted({str((lib[k].info.get("train") or {}).get("weights")) for k in lib})
         if have != [str(want_w)]:
             raise ConfigError(f"expect_weights={want_w}: the library {lib.root} holds models with weights {have}; "
                               f"train it with train.weights={want_w}")

@@ -8,7 +8,8 @@ Per object and family (M1 on TOPS, M2 on TOPS2):
 1. a :class:`DecisionPlan` holds the view sets (one or two, in THOR's ``chooseModel`` order, from
    :class:`~thor2exp.geometry.ViewFacts`), the layer count L (1-based: the model with L layers) and the
    return code;
-2. :func:`predict_sets` asks a :class:`Predictor` for the softmax of each chosen set's L-model;
+2. :func:`predict_families` asks a :class:`Predictor` for the softmax of each chosen set's L-model, one forward
+   pass per distinct (family, view set, L) with every object that needs it;
 3. :func:`two_set_rule`: one set -> its prediction; two sets a, b: the same label -> it; otherwise a label is
    "possible" iff the return code is in its class's rule codes; both or neither possible -> the more confident
    (strict ``>``, a tie goes to b); exactly one -> that one.
@@ -29,7 +30,8 @@ import numpy as np
 from ..errors import ConfigError
 
 __all__ = ["VIEW_SETS", "RETURN_CODES", "PATHS", "FAMILIES", "FUSIONS", "METHODS", "view_layers", "DecisionPlan",
-           "plan_from_views", "code_index", "Predictor", "predict_sets", "SetPredictions", "FamilyDecision",
+           "plan_from_views", "code_index", "Predictor", "predict_sets", "predict_families", "model_calls",
+           "ModelCall", "SetPredictions", "FamilyDecision",
            "two_set_rule", "family_decision", "MethodDecision", "fuse_final", "fuse_sets", "decide_methods"]
 
 VIEW_SETS = ("front", "side", "top")
@@ -124,7 +126,9 @@ class Predictor(Protocol):
 
     ``class_names``: the library's classes in index order. ``per_layer_dim(family)``: columns per layer of X_L.
     ``has(family, view_set, layers)``: whether that model exists. ``predict(family, view_set, layers, x)``:
-    softmax probabilities (n, n_classes) of X_L rows ``x`` (n, layers · per_layer_dim).
+    softmax probabilities (n, n_classes) of X_L rows ``x`` (n, layers · per_layer_dim). Optional
+    ``predict_many(requests)``: the same for a list of (family, view_set, layers, x), returning a list (e.g. run
+    concurrently); :func:`predict_families` uses it when present.
     """
 
     class_names: tuple[str, ...]
@@ -146,30 +150,73 @@ class SetPredictions:
 
 
 def predict_sets(predictor: Predictor, family: str, x_full: np.ndarray, plan: DecisionPlan) -> SetPredictions:
-    """Softmax of each chosen set's L-model for every object, one model call per distinct (set, L).
+    """Softmax of each chosen set's L-model for every object: :func:`predict_families` for one family."""
+    return predict_families(predictor, {family: x_full}, plan, (family,))[family]
 
-    ``x_full``: (n, L_max · per_layer_dim) X_Lmax rows of the objects (X_L is its first L · per_layer_dim
-    columns: the TOPS / TOPS2 layout is layer-major, spec §4.5, §8.3 step 4).
-    """
-    x_full = np.asarray(x_full)
-    n, c = len(plan), len(predictor.class_names)
-    if x_full.shape[0] != n:
-        raise ValueError(f"{family}: {x_full.shape[0]} descriptor rows for {n} planned objects")
+
+@dataclass(frozen=True)
+class ModelCall:
+    """One forward pass of the plan: the ``family``'s (``view_set``, ``layers``) model on the plan positions
+    ``rows`` (ascending), every object that chose that set in either slot; ``slots`` (same length) says in which
+    slot (0 = set a, 1 = set b) each row's result goes."""
+
+    family: str
+    view_set: str
+    layers: int
+    rows: np.ndarray
+    slots: np.ndarray
+
+
+def model_calls(predictor: Predictor, family: str, n_cols: int, plan: DecisionPlan
+                ) -> tuple[list[ModelCall], np.ndarray]:
+    """The forward passes one family needs: one per distinct (view set, L) over both set slots, and ``available``
+    (n,) bool, False for objects whose model is missing (or wider than the ``n_cols`` descriptor columns)."""
     d = int(predictor.per_layer_dim(family))
-    probs = np.full((n, 2, c), np.nan, dtype=np.float32)
-    available = np.ones(n, dtype=bool)
-    for slot in (0, 1):
-        s = plan.sets[:, slot].astype(np.int64)
-        key = np.where(s >= 0, s * 1024 + plan.layers, -1)
-        for k in np.unique(key[key >= 0]):
-            rows = np.flatnonzero(key == k)
-            vs, lay = VIEW_SETS[int(k) // 1024], int(k) % 1024
-            if lay * d > x_full.shape[1] or not predictor.has(family, vs, lay):
-                available[rows] = False
-                continue
-            p = predictor.predict(family, vs, lay, x_full[rows, :lay * d])
-            probs[rows, slot] = np.asarray(p, dtype=np.float32)
-    return SetPredictions(probs, available)
+    available = np.ones(len(plan), dtype=bool)
+    keys = np.where(plan.sets >= 0, plan.sets.astype(np.int64) * 1024 + plan.layers[:, None], -1)  # (n, 2)
+    calls = []
+    for k in np.unique(keys[keys >= 0]).tolist():
+        hit = keys == k  # a row chooses two different sets, so at most one slot per row matches
+        rows = np.flatnonzero(hit.any(axis=1))
+        vs, lay = VIEW_SETS[k // 1024], k % 1024
+        if lay * d > n_cols or not predictor.has(family, vs, lay):
+            available[rows] = False
+            continue
+        calls.append(ModelCall(family, vs, lay, rows, hit[rows, 1].astype(np.int64)))
+    return calls, available
+
+
+def predict_families(predictor: Predictor, x_full: Mapping[str, np.ndarray], plan: DecisionPlan,
+                     families: Sequence[str]) -> dict[str, SetPredictions]:
+    """Softmax of each chosen set's L-model for every object and family: one forward pass per distinct
+    (family, view set, L) with every object that needs it (:func:`model_calls`).
+
+    ``x_full``: family -> (n, L_max · per_layer_dim) X_Lmax rows of the objects (X_L is its first
+    L · per_layer_dim columns: the TOPS / TOPS2 layout is layer-major, spec §4.5, §8.3 step 4). The passes of all
+    families go to the predictor together: ``predictor.predict_many(requests)`` (a list of
+    (family, view_set, layers, x) -> a list of softmax arrays; :class:`~thor2exp.eval.library.LibraryPredictor`
+    may run them concurrently) when it has one, else one ``predict`` call each.
+    """
+    c = len(predictor.class_names)
+    n = len(plan)
+    out: dict[str, SetPredictions] = {}
+    calls: list[ModelCall] = []
+    for f in families:
+        x = np.asarray(x_full[f])
+        if x.shape[0] != n:
+            raise ValueError(f"{f}: {x.shape[0]} descriptor rows for {n} planned objects")
+        fc, available = model_calls(predictor, f, x.shape[1], plan)
+        calls += fc
+        out[f] = SetPredictions(np.full((n, 2, c), np.nan, dtype=np.float32), available)
+    requests = []
+    for m in calls:
+        d = int(predictor.per_layer_dim(m.family))
+        requests.append((m.family, m.view_set, m.layers, np.asarray(x_full[m.family])[m.rows, :m.layers * d]))
+    many = getattr(predictor, "predict_many", None)
+    results = many(requests) if many is not None else [predictor.predict(*r) for r in requests]
+    for m, p in zip(calls, results):
+        out[m.family].probs[m.rows, m.slots] = np.asarray(p, dtype=np.float32)
+    return out
 
 
 @dataclass(frozen=True)

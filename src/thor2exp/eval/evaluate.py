@@ -25,7 +25,7 @@ import numpy as np
 from ..errors import ConfigError
 from . import metrics as M
 from .decision import (FAMILIES, FUSIONS, METHODS, DecisionPlan, FamilyDecision, MethodDecision, Predictor,
-                       decide_methods, plan_from_views, predict_sets)
+                       decide_methods, plan_from_views, predict_families)
 
 __all__ = ["EvalParams", "ObjectInfo", "EvalPlan", "EvalResult", "ExternalMethod", "EXTERNAL_METHODS", "plan_views",
            "plan_evaluation", "predict_batch",
@@ -187,7 +187,7 @@ def predict_batch(ep: EvalPlan, predictor: Predictor, positions: np.ndarray, x_f
     for f in ep.families:
         if f not in x_full:
             raise ConfigError(f"family {f}: no descriptors in the batch (M2 needs TOPS2: a colour network)")
-        sp = predict_sets(predictor, f, x_full[f], sub)
+    for f, sp in predict_families(predictor, x_full, sub, ep.families).items():
         ep.probs[f][pos] = sp.probs
         ep.available[f][pos] = sp.available
     ep.filled[pos] = True

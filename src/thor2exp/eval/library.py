@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..hashing import stable_hash
 
-__all__ = ["LibraryPredictor", "resolve_library_dir", "descriptor_key_of", "library_keys", "check_library_keys"]
+__all__ = ["LibraryPredictor", "run_requests", "make_pool", "resolve_library_dir", "descriptor_key_of", "library_keys", "check_library_keys"]
 
 
 def resolve_library_dir(path: str | Path) -> Path:
@@ -108,10 +108,40 @@ def _entry_describe(cache_path: str | Path) -> Mapping[str, Any] | None:
         return None
 
 
-class LibraryPredictor:
-    """:class:`~thor2exp.eval.decision.Predictor` over a ModelLibrary (inference mode, float32, no grad)."""
+def run_requests(predict: Any, requests: list[tuple[str, str, int, np.ndarray]], pool: Any) -> list[np.ndarray]:
+    """``[predict(*r) for r in requests]``, on the thread ``pool`` when given (the most expensive first, results in
+    request order). Each forward pass is independent and computed exactly as alone (the same model, rows and
+    kernel), so running them concurrently changes no value."""
+    if pool is None or len(requests) < 2:
+        return [predict(*r) for r in requests]
+    order = sorted(range(len(requests)), key=lambda i: -requests[i][3].size)
+    futures = {i: pool.submit(predict, *requests[i]) for i in order}
+    return [futures[i].result() for i in range(len(requests))]
 
-    def __init__(self, library: Any, batch_size: int = 16384):
+
+def make_pool(threads: int, name: str) -> Any:
+    """A thread pool of ``threads`` workers, or None for ``threads == 1`` (checked: a positive integer)."""
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ConfigError(f"model_threads={threads!r}: a positive integer (forward passes run concurrently)")
+    if threads == 1:
+        return None
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(max_workers=threads, thread_name_prefix=name)
+
+
+class LibraryPredictor:
+    """:class:`~thor2exp.eval.decision.Predictor` over a ModelLibrary (inference mode, float32, no grad).
+
+    ``threads``: forward passes of different models run concurrently on that many Python threads
+    (:meth:`predict_many`; torch releases the GIL inside its kernels). For the few-row passes of a robot frame,
+    which are memory-bound (each reads its model's 10-40 MB of first-layer weights), use 2 with one torch thread
+    (``torch.set_num_threads(1)``): torch's own threads on a handful of rows only add synchronisation. For the
+    evaluation's large batches keep 1 and let torch use the cores. The models are in eval mode from
+    :func:`~thor2exp.models.library.load_model`; no weights are copied or converted per call.
+    """
+
+    def __init__(self, library: Any, batch_size: int = 16384, threads: int = 1):
         self.library = library
         self.batch_size = int(batch_size)
         names = None
@@ -132,6 +162,8 @@ class LibraryPredictor:
         self._dims = dims
         self.max_layers = max(int(k[2]) for k in library)
         self.families = tuple(sorted(dims))
+        self._models = {k: library[k].model for k in library}
+        self._pool = make_pool(threads, "thor2exp-models")
 
     def per_layer_dim(self, family: str) -> int:
         if family not in self._dims:
@@ -139,18 +171,29 @@ class LibraryPredictor:
         return self._dims[family]
 
     def has(self, family: str, view_set: str, layers: int) -> bool:
-        return (family, view_set, int(layers)) in self.library.models
+        return (family, view_set, int(layers)) in self._models
 
     def predict(self, family: str, view_set: str, layers: int, x: np.ndarray) -> np.ndarray:
         import torch
 
-        model = self.library[(family, view_set, int(layers))].model
+        model = self._models[(family, view_set, int(layers))]
         xs = np.ascontiguousarray(x, dtype=np.float32)
-        out = np.empty((len(xs), len(self.class_names)), dtype=np.float32)
-        with torch.inference_mode():
+        with torch.inference_mode():  # thread-local: set in the thread that runs the pass
+            if len(xs) <= self.batch_size:
+                return model.predict_proba(torch.from_numpy(xs)).numpy()
+            out = np.empty((len(xs), len(self.class_names)), dtype=np.float32)
             for i in range(0, len(xs), self.batch_size):
                 out[i:i + self.batch_size] = model.predict_proba(torch.from_numpy(xs[i:i + self.batch_size])).numpy()
         return out
+
+    def predict_many(self, requests: list[tuple[str, str, int, np.ndarray]]) -> list[np.ndarray]:
+        """``predict`` of each (family, view_set, layers, x), concurrently on ``threads`` threads."""
+        return run_requests(self.predict, requests, self._pool)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
 
 def library_keys(library: Any, family: str) -> tuple[str | None, str | None, str]:
