@@ -12,8 +12,14 @@ layer rule: 75 % L = 7, the rest 1..7) in 2 environments × 3 occlusion levels.
   descriptor rows are one fabricated block of 10,000 reused for every chunk (making them is not timed).
 
 ``python benchmarks/run.py eval [--quick]`` (quick: 10,000 records, 2,000 for the forward passes; full: 100,000
-records, 10,000 for the forward passes: about 20 M multiply-adds per object (two sets × (7168 + 12159) × 512 for
-the first layer alone), so 20,000 objects/s with forward passes would need ~0.8 TFLOP/s, beyond 2 CPU cores).
+records, 10,000 for the forward passes). The forward passes run through the project's
+:class:`~thor2exp.eval.library.LibraryPredictor` (one pass per (family, view set, L) over both set slots,
+:func:`~thor2exp.eval.decision.predict_families`), and the row reports the FLOPs they need (counted from the
+plan: 2 × (L·d·512 + 512·256 + 256·128 + 128·64 + 64·17) per object, family and chosen set; on these records
+1.67 sets and L = 6.25 on average, so ~29.6 MFLOP per object, 99 % of it in the first layers) and the FLOP rate
+reached. 20,000 objects/s with forward passes would need ~0.59 TFLOP/s of float32 GEMM, about twice the AVX-512
+FMA peak of 2 cores at ~2.5 GHz (2 × 64 FLOP/cycle); one core reaches ~70-100 GFLOP/s here. So that target is
+out of reach on 2 CPU cores at float32 and is reported, not met.
 """
 
 from __future__ import annotations
@@ -96,6 +102,14 @@ def _decide_and_measure(n: int, rng) -> tuple[float, float]:
     return t_plan, t_dec
 
 
+def _forward_flop(plan, dims) -> float:
+    """FLOPs (2 per multiply-add) of every chosen (family, set) pass of the plan, THOR's MLP (512-256-128-64-17)."""
+    rest = 512 * 256 + 256 * 128 + 128 * 64 + 64 * len(CLASSES)
+    n_sets = (plan.sets >= 0).sum(axis=1)
+    return float(sum(2.0 * (n_sets * (plan.layers.astype(np.float64) * d * 512 + rest)).sum()
+                     for d in dims.values()))
+
+
 def run(quick: bool = False) -> list[dict]:
     import torch
 
@@ -110,14 +124,18 @@ def run(quick: bool = False) -> list[dict]:
 
     from thor2exp.eval.evaluate import EvalParams, finish_evaluation, plan_evaluation, predict_batch
 
+    from thor2exp.eval.library import LibraryPredictor
+
     torch.set_num_threads(2)  # the forward passes: the 2 cores
-    nf = 2_000 if quick else 10_000  # the forward passes dominate: ~20 M multiply-adds per object
+    nf = 2_000 if quick else 10_000  # the forward passes dominate: ~30 MFLOP per object
     chunk = min(nf, 10_000)
     objs, _ = _objects(nf, np.random.default_rng(1))
-    fw = RandomThorLibrary(CLASSES, N_C)
-    block = {f: np.random.default_rng(2).random((chunk, 7 * d), dtype=np.float32) for f, d in fw.dims.items()}
+    rl = RandomThorLibrary(CLASSES, N_C)
+    fw = LibraryPredictor(rl.model_library())
+    block = {f: np.random.default_rng(2).random((chunk, 7 * d), dtype=np.float32) for f, d in rl.dims.items()}
     params = EvalParams(bootstrap_resamples=1000)
     ep = plan_evaluation(objs, CLASSES, params, 7)
+    flop = _forward_flop(ep.plan, rl.dims)
     t0 = time.perf_counter()
     t_fwd = 0.0
     for i in range(0, nf, chunk):
@@ -130,5 +148,7 @@ def run(quick: bool = False) -> list[dict]:
     assert res.metrics["counts"]["evaluated"] == nf
     rows.append(result("eval_with_forward_passes", nf / total, "objects/s", ">= 20000", nf / total >= 20000,
                        records=nf, seconds=round(total, 3), forward_seconds=round(t_fwd, 3),
-                       note="both libraries' ThorMLP forward passes at the real input sizes, 2 torch threads"))
+                       mflop_per_object=round(flop / nf / 1e6, 2), forward_gflop_per_s=round(flop / t_fwd / 1e9, 1),
+                       note="both libraries' ThorMLP forward passes at the real input sizes (LibraryPredictor, one "
+                            "pass per family, view set and L), 2 torch threads"))
     return rows
