@@ -102,6 +102,9 @@ def test_class_map_files_and_ocid_ref(tmp_path):
     assert [f.instances for f in r][2:] == [{3: "mug"}, {3: "mug", 4: "bowl"}]
     assert r.skips.total == 0
     assert {"ref.json", "map.yaml"} <= {p.name for p in r._extra_files()}
+    # side files outside the dataset root (the README's layout) enter the manifest by their absolute paths
+    names = {row[0] for row in r.shared_manifest()}
+    assert {str((tmp_path / "ref.json").resolve()), str((tmp_path / "map.yaml").resolve())} <= names
 
 
 @pytest.mark.parametrize("content, match", [

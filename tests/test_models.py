@@ -187,3 +187,15 @@ def test_best_weights_option_keeps_the_best_epoch():
     assert a.best_epoch[0] in (0, 1, 2) and a.best_states[0] is not None
     best = a.final_state(1)
     assert all(torch.equal(best[k], v) for k, v in a.best_states[0].items())
+
+
+def test_inference_imports_do_not_load_lightning():
+    """thor2exp.models for inference / crop workers does not import Lightning; the training names still resolve."""
+    import subprocess
+    import sys
+
+    code = ("import sys, thor2exp.models.crops, thor2exp.models.library, thor2exp.models.mlp; "
+            "assert 'lightning' not in sys.modules, 'lightning imported'; "
+            "from thor2exp.models import TrainParams; assert 'lightning' in sys.modules; print('ok')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-1500:]

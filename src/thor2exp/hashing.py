@@ -69,11 +69,20 @@ def stable_hash(*parts: Any, length: int = 16) -> str:
 
 
 def file_manifest(paths: Iterable[Path], root: Path | None = None) -> list[tuple[str, int, int]]:
-    """(relative path, size, mtime_ns) per file, sorted: a cheap manifest of the inputs of a stage."""
+    """(relative path, size, mtime_ns) per file, sorted: a cheap manifest of the inputs of a stage.
+
+    A file outside ``root`` (a side file such as an OCID ``class_map`` kept next to, not inside, the dataset) is
+    named by its absolute path."""
     out = []
     for p in paths:
         p = Path(p)
         st = p.stat()
-        rel = str(p.relative_to(root)) if root is not None else str(p)
+        if root is None:
+            rel = str(p)
+        else:
+            try:
+                rel = str(p.relative_to(root))
+            except ValueError:
+                rel = str(p.resolve())
         out.append((rel, int(st.st_size), int(st.st_mtime_ns)))
     return sorted(out)
