@@ -167,6 +167,18 @@ def test_one_forward_pass_per_family_set_and_layer_across_slots():
     assert len(pm.batches) == 6 and {b[0] for b in pm.batches} == {"m1", "m2"}
     np.testing.assert_array_equal(out["m1"].probs, sp.probs)
     np.testing.assert_array_equal(out["m2"].probs, sp.probs)
+    # bounded groups of inputs (the evaluation's large batches): the same results
+    import thor2exp.eval.decision as dec
+
+    old, dec._MAX_REQUEST_BYTES = dec._MAX_REQUEST_BYTES, 1
+    try:
+        groups = []
+        pm.predict_many = lambda reqs: groups.append(len(reqs)) or [pm.predict(*r) for r in reqs]
+        small = predict_families(pm, {"m1": x, "m2": x}, plan, ("m1", "m2"))
+    finally:
+        dec._MAX_REQUEST_BYTES = old
+    assert groups == [1] * 6
+    np.testing.assert_array_equal(small["m1"].probs, sp.probs)
 
 
 def test_view_layers_accessor_and_plan():

@@ -186,6 +186,10 @@ def model_calls(predictor: Predictor, family: str, n_cols: int, plan: DecisionPl
     return calls, available
 
 
+#: the most input bytes handed to the predictor at once (the evaluation's large batches go in several groups)
+_MAX_REQUEST_BYTES = 1 << 26
+
+
 def predict_families(predictor: Predictor, x_full: Mapping[str, np.ndarray], plan: DecisionPlan,
                      families: Sequence[str]) -> dict[str, SetPredictions]:
     """Softmax of each chosen set's L-model for every object and family: one forward pass per distinct
@@ -208,14 +212,29 @@ def predict_families(predictor: Predictor, x_full: Mapping[str, np.ndarray], pla
         fc, available = model_calls(predictor, f, x.shape[1], plan)
         calls += fc
         out[f] = SetPredictions(np.full((n, 2, c), np.nan, dtype=np.float32), available)
-    requests = []
-    for m in calls:
-        d = int(predictor.per_layer_dim(m.family))
-        requests.append((m.family, m.view_set, m.layers, np.asarray(x_full[m.family])[m.rows, :m.layers * d]))
     many = getattr(predictor, "predict_many", None)
-    results = many(requests) if many is not None else [predictor.predict(*r) for r in requests]
-    for m, p in zip(calls, results):
-        out[m.family].probs[m.rows, m.slots] = np.asarray(p, dtype=np.float32)
+    pending: list[ModelCall] = []
+    requests: list[tuple[str, str, int, np.ndarray]] = []
+    size = 0
+
+    def flush() -> None:
+        results = many(requests) if many is not None else [predictor.predict(*r) for r in requests]
+        for m, p in zip(pending, results):
+            out[m.family].probs[m.rows, m.slots] = np.asarray(p, dtype=np.float32)
+        pending.clear()
+        requests.clear()
+
+    for m in calls:  # the inputs are row copies: hand them over in groups of bounded size (a robot frame: one)
+        d = int(predictor.per_layer_dim(m.family))
+        x = np.asarray(x_full[m.family])[m.rows, :m.layers * d]
+        if requests and size + x.nbytes > _MAX_REQUEST_BYTES:
+            flush()
+            size = 0
+        pending.append(m)
+        requests.append((m.family, m.view_set, m.layers, x))
+        size += x.nbytes
+    if requests:
+        flush()
     return out
 
 
