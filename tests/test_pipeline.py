@@ -151,3 +151,24 @@ def test_submitit_local_launcher_runs_a_smoke_job(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads((sweep / "0" / "run_summary.json").read_text())["seed"] == 3
     assert any((sweep / ".submitit").rglob("*_result.pkl")) or any((sweep / ".submitit").iterdir())
+
+
+def test_no_object_unity_reuses_the_training_side():
+    """view.occlusion_flip is test time only: thor2-run's library key and the synthetic-view cache key ignore it,
+    so the no_object_unity ablation reuses the library and the training descriptors of the default run."""
+    from omegaconf import OmegaConf
+
+    from thor2exp.data.stages import _training_describe
+    from thor2exp.describe import DescribeParams
+    from thor2exp.geometry import ViewParams
+    from thor2exp.hashing import stable_hash
+    from thor2exp.pipeline import _training_descriptor
+
+    base = OmegaConf.to_container(_compose(["experiment=smoke"]).descriptor, resolve=True)
+    abl = OmegaConf.to_container(_compose(["experiment=smoke", "ablation=no_object_unity"]).descriptor, resolve=True)
+    assert abl["view"]["occlusion_flip"] is False and "occlusion_flip" not in base["view"]
+    assert stable_hash(_training_descriptor(abl)) == stable_hash(_training_descriptor(base)) == stable_hash(base)
+    off = DescribeParams(view=ViewParams(occlusion_flip=False))
+    assert stable_hash(_training_describe(off)) == stable_hash(DescribeParams()) != stable_hash(off)
+    tops2 = OmegaConf.to_container(_compose(["experiment=smoke", "ablation=tops2_no_delta"]).descriptor, resolve=True)
+    assert stable_hash(_training_descriptor(tops2)) != stable_hash(base)  # Delta changes the training side
