@@ -89,7 +89,8 @@ def export_onnx(library_dir: str | Path, check_rows: int = 64, atol: float = 1e-
 class OnnxPredictor:
     """:class:`~thor2exp.eval.decision.Predictor` over a library's ``model.onnx`` files (onnxruntime, 1 thread per
     session). ``threads``: sessions of different models run concurrently on that many Python threads
-    (:meth:`predict_many`; onnxruntime releases the GIL in ``run``), as :class:`~thor2exp.eval.library.LibraryPredictor`.
+    (:meth:`predict_many`; onnxruntime releases the GIL in ``run``), as
+    :class:`~thor2exp.eval.library.LibraryPredictor`.
     Every session is created here, once, so no frame pays for building one."""
 
     def __init__(self, library: Any, threads: int = 1):

@@ -22,7 +22,8 @@ import numpy as np
 from ..errors import ConfigError
 from ..hashing import stable_hash
 
-__all__ = ["LibraryPredictor", "run_requests", "make_pool", "resolve_library_dir", "descriptor_key_of", "library_keys", "check_library_keys"]
+__all__ = ["LibraryPredictor", "run_requests", "make_pool", "resolve_library_dir", "descriptor_key_of", "library_keys",
+           "check_library_keys"]
 
 
 def resolve_library_dir(path: str | Path) -> Path:

@@ -510,7 +510,8 @@ def align_object(cloud: ObjectCloud, params: ViewParams = ViewParams()) -> Align
     """Test-time alignment of one object cloud (spec §6.3 steps 9-14).
 
     ``cloud``: metric camera-frame :class:`ObjectCloud`. Steps: markers appended; VN core (metres, or scaled
-    first with ``order="scale_first"``); ×σ_s; need-to-flip and Rz(π) (not with ``occlusion_flip=False``); T; orientCamBottom; copy as ``flat``;
+    first with ``order="scale_first"``); ×σ_s; need-to-flip and Rz(π) (not with ``occlusion_flip=False``); T;
+    orientCamBottom; copy as ``flat``;
     Ry(tilt); T. Returns the final object rows (scaled units, min 0) and ``T(flat)`` for the view facts.
 
     Every rotation after the VN also turns about the (scaled) centroid of all rows and T only translates, so the
