@@ -185,7 +185,9 @@ def test_bundled_library_needs_no_training_cache(setup, frames, rec, tmp_path): 
     with pytest.raises(ConfigError, match="bundle_library"):
         Recognizer.load(broken, rules={"dimensions": str(setup["dims"])})
     f = next(iter(frames.values()))
-    with Recognizer.load(lib, rules={"dimensions": str(setup["dims"])}) as r2:
+    # (and the forward passes on 2 model threads give the same recognitions, probabilities included)
+    with Recognizer.load(lib, rules={"dimensions": str(setup["dims"])}, model_threads=2) as r2:
+        assert r2.predictor._pool is not None
         assert r2(f.rgb, f.depth_m, f.labels, f.intrinsics) == rec(f.rgb, f.depth_m, f.labels, f.intrinsics)
 
 
@@ -204,7 +206,7 @@ def test_onnx_export_and_backend(setup, frames, rec, tmp_path):  # noqa: F811
     assert len(files) == 24 and all(p.is_file() for p in files)
     f = next(iter(frames.values()))
     ref = rec(f.rgb, f.depth_m, f.labels, f.intrinsics)
-    with Recognizer.load(lib, backend="onnx", rules={"dimensions": str(setup["dims"])}) as r2:
+    with Recognizer.load(lib, backend="onnx", rules={"dimensions": str(setup["dims"])}, model_threads=2) as r2:
         got = r2(f.rgb, f.depth_m, f.labels, f.intrinsics)
     assert [r.label for r in got] == [r.label for r in ref]
     assert np.allclose([r.probability for r in got], [r.probability for r in ref], atol=1e-5)
