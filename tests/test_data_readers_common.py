@@ -206,3 +206,49 @@ def test_read_yaml_libyaml_equals_pure_python(tmp_path):
     p.write_bytes(b"mug: \xff\xfe")
     with pytest.raises(FrameDecodeError, match="malformed YAML"):
         read_yaml(p)
+
+
+def test_read_rgb_libspng_path_equals_opencv(tmp_path):
+    """Plain 8-bit RGB PNGs go through libspng (pyspng), everything else through OpenCV; the pixels equal
+    OpenCV's in every case, and a corrupt colour PNG is still a FrameDecodeError naming the file."""
+    from PIL import Image
+
+    from thor2exp.data import imageio
+
+    rng = np.random.default_rng(5)
+    rgb = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    rgb[:10] = rgb[0]  # flat rows (Up / Sub filters) next to noisy ones (Paeth / Average)
+    cases = {}
+    for level in (0, 1, 3, 9):  # OpenCV's writer at several zlib levels
+        p = tmp_path / f"cv{level}.png"
+        cv2.imwrite(str(p), rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, level])
+        cases[p] = True
+    Image.fromarray(rgb).save(tmp_path / "pil.png", optimize=True)
+    cases[tmp_path / "pil.png"] = True
+    Image.fromarray(rgb).save(tmp_path / "trns.png", transparency=(1, 2, 3))  # a tRNS chunk: OpenCV adds alpha
+    cases[tmp_path / "trns.png"] = False
+    Image.fromarray(np.dstack([rgb, rgb[:, :, 0]]), "RGBA").save(tmp_path / "rgba.png")
+    cases[tmp_path / "rgba.png"] = False
+    Image.fromarray(rgb).convert("P").save(tmp_path / "pal.png")
+    cases[tmp_path / "pal.png"] = False
+    cv2.imwrite(str(tmp_path / "rgb16.png"), rgb.astype(np.uint16) * 257)
+    for p, fast in cases.items():
+        assert (imageio._fast_rgb(p) is not None) == fast, p.name
+        raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        want = cv2.cvtColor(raw, cv2.COLOR_BGRA2RGB if raw.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+        got = read_rgb(p)
+        assert got.dtype == np.uint8 and got.flags.c_contiguous and np.array_equal(got, want), p.name
+        assert np.array_equal(read_rgb(p, swap_rb=True), raw[:, :, :3]), p.name
+    with pytest.raises(FrameDecodeError, match="8-bit"):
+        read_rgb(tmp_path / "rgb16.png")
+    with pytest.raises(FrameDecodeError, match="expected 54x37"):
+        read_rgb(tmp_path / "cv3.png", shape=(37, 54))
+    data = (tmp_path / "cv3.png").read_bytes()
+    (tmp_path / "cut.png").write_bytes(data[: len(data) // 2])  # truncated inside IDAT
+    with pytest.raises(FrameDecodeError, match="cut.png"):
+        read_rgb(tmp_path / "cut.png")
+    bad = bytearray(data)
+    bad[len(bad) // 2] ^= 0xFF  # a flipped byte in the compressed pixels
+    (tmp_path / "flip.png").write_bytes(bytes(bad))
+    with pytest.raises(FrameDecodeError, match="flip.png"):
+        read_rgb(tmp_path / "flip.png")

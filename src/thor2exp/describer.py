@@ -104,6 +104,124 @@ def _describe_task(window: FrameWindow, instance_id: int, intrinsics: Intrinsics
     return describe_window(window, instance_id, intrinsics, _WORKER["params"], _WORKER["palette"])
 
 
+def _pickled_reader(reader: "FrameReader") -> bytes | None:
+    """The reader pickled once for the workers of a dataset pass; None for a reader that cannot be pickled (its
+    pass then reads on a thread of the calling process)."""
+    import pickle
+
+    try:
+        return pickle.dumps(reader, protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception:
+        return None
+
+
+def _install_pickled_reader(token: int, blob: bytes) -> int:
+    import pickle
+
+    return _install_reader(token, pickle.loads(blob))
+
+
+def _install_reader(token: int, reader: "FrameReader") -> int:
+    # One call per worker (the barrier makes each land on a distinct worker): the reader of a dataset pass, kept
+    # until the next pass replaces it. The worker is one core of the pool: it decodes in its own thread.
+    if getattr(reader, "decode_threads", 1) != 1:
+        reader.decode_threads = 1  # type: ignore[attr-defined]  # same frame, no helper thread
+    _WORKER["reader"] = (token, reader)
+    _WORKER["barrier"].wait(timeout=120)
+    return os.getpid()
+
+
+def _pass_task(token: int, frame_id: str) -> tuple[str, Any, Any]:
+    """Read frame ``frame_id`` with the installed reader and describe its evaluated instances, in this worker.
+
+    Returns ``("corrupt", FrameDecodeError, None)`` or ``("ok", shipped frame, FrameResult)``."""
+    from .data.frames import FrameDecodeError
+
+    have, reader = _WORKER.get("reader", (None, None))
+    if have != token:
+        raise DescriberError("dataset pass: this worker has no reader for the pass (internal error)")
+    try:
+        frame = reader.load(frame_id)
+    except FrameDecodeError as e:
+        return "corrupt", e, None
+    res = describe_frame(frame.rgb, frame.depth_m, frame.labels, frame.intrinsics, _WORKER["params"],
+                         _WORKER["palette"], sorted(frame.instances))
+    return "ok", _ship_frame(frame), res
+
+
+# -- frames from the workers to the calling process, through shared memory ------------------------------------------
+_FRAME_ARRAYS = ("rgb", "depth_m", "labels", "points")
+_SHM_DIR = "/dev/shm"  # a RAM file system on Linux; elsewhere frames travel pickled
+
+
+@dataclass(frozen=True)
+class _ShippedFrame:
+    """A :class:`Frame` whose arrays were written to one file on a RAM file system: the frame without them, the
+    file, and (field, dtype, shape, offset) per array. Pickling a 1280 x 720 frame (~10 MB) costs the receiving
+    process ~12 ms of CPU; mapping the file costs ~0.1 ms (the pages are shared, not copied)."""
+
+    frame: Any
+    path: str
+    arrays: tuple[tuple[str, str, tuple[int, ...], int], ...]
+
+
+def _ship_frame(frame: "Frame") -> "Frame | _ShippedFrame":
+    import dataclasses
+    import tempfile
+
+    if not os.path.isdir(_SHM_DIR) or not os.access(_SHM_DIR, os.W_OK):
+        return frame
+    specs: list[tuple[str, str, tuple[int, ...], int]] = []
+    fd, path = tempfile.mkstemp(prefix="thor2exp-frame-", dir=_SHM_DIR)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            offset = 0
+            for name in _FRAME_ARRAYS:
+                a = getattr(frame, name)
+                if a is None:
+                    continue
+                a = np.ascontiguousarray(a)
+                f.write(a.reshape(-1).view(np.uint8).data)
+                specs.append((name, a.dtype.str, tuple(a.shape), offset))
+                offset += a.nbytes
+                pad = -offset % 64  # every array starts aligned
+                if pad:
+                    f.write(b"\0" * pad)
+                    offset += pad
+    except BaseException:
+        os.unlink(path)
+        raise
+    light = dataclasses.replace(frame, **{name: None for name, *_ in specs})
+    return _ShippedFrame(light, path, tuple(specs))
+
+
+def _receive_frame(item: "Frame | _ShippedFrame") -> "Frame":
+    """The frame of :func:`_ship_frame`, its arrays mapped copy-on-write from the file (removed at once; the
+    mapping lives as long as the arrays)."""
+    import dataclasses
+    import mmap
+
+    if not isinstance(item, _ShippedFrame):
+        return item
+    try:
+        with open(item.path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            buf = mmap.mmap(f.fileno(), size, access=mmap.ACCESS_COPY) if size else b""
+    finally:
+        os.unlink(item.path)
+    arrays = {name: np.frombuffer(buf, dtype=np.dtype(dt), count=int(np.prod(shape)), offset=off).reshape(shape)
+              for name, dt, shape, off in item.arrays}
+    return dataclasses.replace(item.frame, **arrays)
+
+
+def _discard(item: "Frame | _ShippedFrame") -> None:
+    if isinstance(item, _ShippedFrame):
+        try:
+            os.unlink(item.path)
+        except FileNotFoundError:
+            pass
+
+
 # -- main side -----------------------------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class DescribedFrame:
@@ -296,6 +414,7 @@ class FrameDescriber:
         self._pool: ProcessPoolExecutor | None = None
         self._finalizer: weakref.finalize | None = None
         self._closed = False
+        self._pass_token = 0
         if workers > 1:
             self._start()
 
@@ -373,7 +492,14 @@ class FrameDescriber:
         """
         if isinstance(read_ahead, bool) or not isinstance(read_ahead, int) or read_ahead < 1:
             raise FrameInputError(f"read_ahead={read_ahead!r} must be an integer >= 1")
+        if self._closed:
+            raise DescriberError("this FrameDescriber is closed; create a new one")
         ids = reader.frame_ids() if frame_ids is None else list(frame_ids)
+        if self.workers > 1 and self.policy != "local":
+            blob = _pickled_reader(reader)
+            if blob is not None:
+                yield from self._pass_on_pool(reader, blob, ids, counter, read_ahead)
+                return
         ahead = _ReadAhead(reader, ids, counter, read_ahead)
         try:
             for frame in ahead:
@@ -381,6 +507,61 @@ class FrameDescriber:
                 yield DescribedFrame(frame, res)
         finally:
             ahead.close()
+
+    def _pass_on_pool(self, reader: "FrameReader", blob: bytes, ids: Sequence[str],
+                      counter: "SkipCounter | None", read_ahead: int) -> Iterator[DescribedFrame]:
+        # Whole frames to the workers: each reads its frame (decoding is half of a frame's work) and describes it;
+        # the frame comes back through shared memory. Up to workers + read_ahead frames are in flight.
+        import collections
+
+        from .data.frames import record_skips
+
+        if self._pool is None:
+            self._start()
+        pool = self._pool
+        assert pool is not None
+        self._pass_token += 1
+        token = self._pass_token
+        counter = reader.skips if counter is None else counter
+        pending: collections.deque = collections.deque()
+        todo = iter(ids)
+
+        def submit_next() -> None:
+            fid = next(todo, None)
+            if fid is not None:
+                pending.append((fid, pool.submit(_pass_task, token, fid)))
+
+        try:
+            for f in [pool.submit(_install_pickled_reader, token, blob) for _ in range(self.workers)]:
+                f.result()
+            for _ in range(self.workers + read_ahead):
+                submit_next()
+            while pending:
+                fid, fut = pending.popleft()
+                kind, item, res = fut.result()
+                submit_next()  # keep the workers busy while this frame is consumed
+                if kind == "corrupt":
+                    reader.count_corrupt(fid, item, counter)
+                    continue
+                frame = _receive_frame(item)
+                record_skips(counter, frame)
+                for o in res.objects:
+                    _refreeze(o)
+                self._policy.used["pool"] += 1
+                yield DescribedFrame(frame, res)
+        except (BrokenProcessPool, threading.BrokenBarrierError):
+            self._drop_pool()
+            raise DescriberError("a worker process of the FrameDescriber died (killed, or out of memory) during "
+                                 "the dataset pass; the next call starts a fresh pool") from None
+        finally:
+            for _, fut in pending:  # left early or failed: drop the frames still in flight
+                if not fut.cancel():
+                    try:
+                        kind, item, _ = fut.result()
+                    except BaseException:
+                        continue
+                    if kind == "ok":
+                        _discard(item)
 
     @property
     def mode_counts(self) -> dict[str, int]:

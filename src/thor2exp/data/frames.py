@@ -317,14 +317,22 @@ class FrameReader(abc.ABC):
         try:
             frame = self.load(frame_id)
         except FrameDecodeError as e:
-            if self.strict:
-                raise
-            n = max(1, self._n_annotated(frame_id))
-            for _ in range(n):
-                counter.add(CorruptInput(str(e), frame=frame_id), dataset=self.dataset)
+            self.count_corrupt(frame_id, e, counter)
             return None
         record_skips(counter, frame)
         return frame
+
+    def count_corrupt(self, frame_id: str, error: FrameDecodeError, counter: SkipCounter | None = None) -> None:
+        """What :meth:`load_or_skip` does with a frame whose :meth:`load` raised ``error``: a strict reader
+        re-raises it, a lenient one counts one :class:`~thor2exp.errors.CorruptInput` per annotated object of the
+        frame (at least one) in ``counter`` (default :attr:`skips`). For callers that load frames elsewhere (the
+        worker processes of :meth:`~thor2exp.describer.FrameDescriber.describe_reader`)."""
+        if self.strict:
+            raise error
+        counter = self.skips if counter is None else counter
+        n = max(1, self._n_annotated(frame_id))
+        for _ in range(n):
+            counter.add(CorruptInput(str(error), frame=frame_id), dataset=self.dataset)
 
     def frames(self, counter: SkipCounter | None = None) -> Iterator[Frame]:
         """Lazily yield every decodable frame in :meth:`frame_ids` order, counting skips in ``counter``."""
