@@ -171,25 +171,25 @@ def test_dead_worker_is_reported_and_replaced():
 
 
 def test_auto_policy_measures_both_ways_and_keeps_results(palette):
-    """policy="auto": the first frames alternate between the pool and the calling process, a frame with one object
+    """policy="auto": the first two frames try the pool and the calling process, a frame with one object
     stays local, later frames go the way measured faster (with a probe of the other way every 16th frame); every
     result equals describe_frame whichever way it went."""
     rgb, depth, labels = FRAMES[0][1:]
     ref = describe_frame(rgb, depth, labels, K, DescribeParams(), palette)
     with FrameDescriber(DescribeParams(), palette, workers=2) as d:
         assert d.policy == "auto"
-        for i in range(4):
+        for i in range(2):
             _same(d(rgb, depth, labels, K), ref)
-        assert d.mode_counts == {"pool": 2, "local": 2}  # exploration: two frames each way
+        assert d.mode_counts == {"pool": 1, "local": 1}  # exploration: one frame each way
         one = d(rgb, depth, labels, K, instance_ids=[2])
-        assert d.mode_counts == {"pool": 2, "local": 3}  # one object: nothing to share
+        assert d.mode_counts == {"pool": 1, "local": 2}  # one object: nothing to share
         _same(one, describe_frame(rgb, depth, labels, K, DescribeParams(), palette, instance_ids=[2]))
-        for i in range(12):
+        for i in range(16):
             _same(d(rgb, depth, labels, K), ref)
         counts = d.mode_counts
-        # which way the 12 later frames go depends on this machine's timings; the probe schedule itself is pinned
-        # down with injected timings in test_mode_policy_probes_the_other_way
-        assert sum(counts.values()) == 17 and min(counts.values()) >= 2
+        # which way the 16 later frames go depends on this machine's timings (with one probe of the other way); the
+        # probe schedule itself is pinned down with injected timings in test_mode_policy_probes_the_other_way
+        assert sum(counts.values()) == 19 and min(counts.values()) >= 2
 
 
 def test_mode_policy_follows_the_measurements():
@@ -215,9 +215,15 @@ def test_mode_policy_probes_the_other_way():
         mode = p.choose(10_000, 3)
         chosen.append(mode)
         p.record(mode, 10_000 + len(chosen), 0.050 if mode == "pool" else 0.010)  # local is always faster
-    # two frames each way first, then local, except every 4th frame (frames 4, 8, 12) which probes the pool
-    assert chosen[:4] == ["pool", "local", "pool", "local"]
-    assert [i + 1 for i, m in enumerate(chosen) if m == "pool" and i >= 4] == [8, 12]
+    # one frame each way first, then local, except every 4th frame (frames 4, 8, 12) which probes the pool
+    assert chosen[:2] == ["pool", "local"]
+    assert [i + 1 for i, m in enumerate(chosen) if m == "pool" and i >= 2] == [4, 8, 12]
+    p2 = _ModePolicy("auto", probe_every=1000, explore=2)  # a longer exploration on request
+    seen = []
+    for _ in range(4):
+        seen.append(p2.choose(10_000, 3))
+        p2.record(seen[-1], 10_000, 0.010)
+    assert seen == ["pool", "local", "pool", "local"]
 
 
 def _uwis_tree(root):
@@ -273,5 +279,31 @@ def test_describe_reader_pass_equals_frame_by_frame(tmp_path, workers):
         assert threading.active_count() <= before
         with pytest.raises(FrameInputError, match="read_ahead"):
             next(d.describe_reader(reader, read_ahead=0))
+        if workers > 1:  # frames read in the workers: their RAM files are gone, also after leaving early
+            shm = tmp_path / "shm"
+            shm.mkdir()
+            d.shm_dir = str(shm)
+            again = list(d.describe_reader(reader, read_ahead=3))
+            it = d.describe_reader(reader)
+            next(it)
+            it.close()
+            assert not list(shm.iterdir())
+            d.shm_dir = None  # no RAM file system: the frames travel pickled
+            pickled = list(d.describe_reader(reader))
+            reader.lock = threading.Lock()  # a reader that cannot be pickled: its pass reads on a thread here
+            n_pool = d.mode_counts["pool"]
+            for a, b in zip(list(d.describe_reader(reader)), got):
+                assert np.array_equal(a.frame.rgb, b.frame.rgb)
+                _same(a.result, b.result)
+            assert d.mode_counts["pool"] == n_pool + len(got)  # described frame by frame (on the pool)
+            del reader.lock
+            for a, b in zip(again + pickled, got + got):
+                assert a.frame.frame_id == b.frame.frame_id and a.frame.instances == b.frame.instances
+                for name in ("rgb", "depth_m", "labels"):
+                    x, y = getattr(a.frame, name), getattr(b.frame, name)
+                    assert x.dtype == y.dtype and np.array_equal(x, y) and x.flags.writeable
+                _same(a.result, b.result)
+            assert d.mode_counts["pool"] == 3 * len(got) + 1 + len(got) + 1
+            assert reader.skips.by_reason["corrupt_input"] == 4 * 5  # on the 4 full passes (not on frames never consumed)
     with FrameDescriber(DescribeParams(), None) as d, pytest.raises(DatasetError, match="000001_depth.png"):
         list(d.describe_reader(UWISReader(tmp_path, strict=True)))

@@ -115,18 +115,19 @@ def _pickled_reader(reader: "FrameReader") -> bytes | None:
         return None
 
 
-def _install_pickled_reader(token: int, blob: bytes) -> int:
+def _install_pickled_reader(token: int, blob: bytes, shm_dir: str | None) -> int:
     import pickle
 
-    return _install_reader(token, pickle.loads(blob))
+    return _install_reader(token, pickle.loads(blob), shm_dir)
 
 
-def _install_reader(token: int, reader: "FrameReader") -> int:
+def _install_reader(token: int, reader: "FrameReader", shm_dir: str | None = None) -> int:
     # One call per worker (the barrier makes each land on a distinct worker): the reader of a dataset pass, kept
     # until the next pass replaces it. The worker is one core of the pool: it decodes in its own thread.
     if getattr(reader, "decode_threads", 1) != 1:
         reader.decode_threads = 1  # type: ignore[attr-defined]  # same frame, no helper thread
     _WORKER["reader"] = (token, reader)
+    _WORKER["shm_dir"] = shm_dir
     _WORKER["barrier"].wait(timeout=120)
     return os.getpid()
 
@@ -146,12 +147,12 @@ def _pass_task(token: int, frame_id: str) -> tuple[str, Any, Any]:
         return "corrupt", e, None
     res = describe_frame(frame.rgb, frame.depth_m, frame.labels, frame.intrinsics, _WORKER["params"],
                          _WORKER["palette"], sorted(frame.instances))
-    return "ok", _ship_frame(frame), res
+    return "ok", _ship_frame(frame, _WORKER.get("shm_dir")), res
 
 
 # -- frames from the workers to the calling process, through shared memory ------------------------------------------
 _FRAME_ARRAYS = ("rgb", "depth_m", "labels", "points")
-_SHM_DIR = "/dev/shm"  # a RAM file system on Linux; elsewhere frames travel pickled
+SHM_DIR = "/dev/shm"  # a RAM file system on Linux; where it is absent, frames travel pickled
 
 
 @dataclass(frozen=True)
@@ -165,14 +166,14 @@ class _ShippedFrame:
     arrays: tuple[tuple[str, str, tuple[int, ...], int], ...]
 
 
-def _ship_frame(frame: "Frame") -> "Frame | _ShippedFrame":
+def _ship_frame(frame: "Frame", shm_dir: str | None) -> "Frame | _ShippedFrame":
     import dataclasses
     import tempfile
 
-    if not os.path.isdir(_SHM_DIR) or not os.access(_SHM_DIR, os.W_OK):
+    if shm_dir is None or not os.path.isdir(shm_dir) or not os.access(shm_dir, os.W_OK):
         return frame
     specs: list[tuple[str, str, tuple[int, ...], int]] = []
-    fd, path = tempfile.mkstemp(prefix="thor2exp-frame-", dir=_SHM_DIR)
+    fd, path = tempfile.mkstemp(prefix="thor2exp-frame-", dir=shm_dir)
     try:
         with os.fdopen(fd, "wb") as f:
             offset = 0
@@ -320,14 +321,17 @@ class _ModePolicy:
     ``"pool"`` / ``"local"`` always; ``"auto"`` measures. Frames with fewer than two objects to describe stay in the
     calling process (nothing to share). Otherwise each mode's wall time per frame is fitted against the frame's work
     (the pixels of its objects' bounding boxes, known before any object is described): the first frames alternate
-    between the modes until each has two, then every frame takes the mode predicted faster for its work, and every
-    ``probe_every``-th frame the other one, so the choice follows a machine whose load changes. Both modes give the
-    same results bit for bit, so the choice changes the speed only.
+    between the modes until each has ``explore`` (default one: exploring costs the slower mode's time on every
+    frame it lasts), then every frame takes the mode predicted faster for its work (proportional to the work until
+    a mode has four frames, then the fitted line), and every ``probe_every``-th frame the other one, so the choice
+    follows a machine whose load changes. Both modes give the same results bit for bit, so the choice changes the
+    speed only.
     """
 
-    def __init__(self, policy: str, probe_every: int = 16):
+    def __init__(self, policy: str, probe_every: int = 16, explore: int = 1):
         self.policy = policy
         self.probe_every = probe_every
+        self.explore = explore
         self.fits = {"pool": _Fit(), "local": _Fit()}
         self.frames = 0
         self.used = {"pool": 0, "local": 0}
@@ -339,7 +343,7 @@ class _ModePolicy:
             return "local"
         self.frames += 1
         pool, local = self.fits["pool"], self.fits["local"]
-        if pool.count < 2 or local.count < 2:
+        if pool.count < self.explore or local.count < self.explore:
             return "pool" if pool.count <= local.count else "local"
         best = "pool" if pool.predict(work) < local.predict(work) else "local"
         if self.frames % self.probe_every == 0:
@@ -386,9 +390,9 @@ class FrameDescriber:
 
     The pool wins when a frame has enough work to share and a core is free for each worker; it loses on small
     frames (sending the windows and collecting the results costs more than half the frame) and on a machine
-    whose cores are busy with other work, where two workers only queue behind it. ``"auto"`` fits each mode's
-    wall time against the frame's work (the pixels of its objects' bounding boxes), probes the other mode every
-    16th frame, and keeps frames with one object in the calling process. :attr:`mode_counts` tells how many frames
+    whose cores are busy with other work, where two workers only queue behind it. ``"auto"`` tries each mode on
+    one frame, then fits each mode's wall time against the frame's work (the pixels of its objects' bounding
+    boxes), probes the other mode every 16th frame, and keeps frames with one object in the calling process. :attr:`mode_counts` tells how many frames
     went each way.
 
     Use it as a context manager or call :meth:`close`; a describer that is garbage-collected shuts its pool
@@ -415,6 +419,9 @@ class FrameDescriber:
         self._finalizer: weakref.finalize | None = None
         self._closed = False
         self._pass_token = 0
+        #: Where the workers of a dataset pass put each frame's arrays for this process (a RAM file system, one
+        #: file per frame in flight, removed as soon as it is mapped); None or absent: the frames travel pickled.
+        self.shm_dir: str | None = SHM_DIR
         if workers > 1:
             self._start()
 
@@ -480,8 +487,15 @@ class FrameDescriber:
     def describe_reader(self, reader: "FrameReader", frame_ids: Sequence[str] | None = None,
                         counter: "SkipCounter | None" = None, read_ahead: int = 2) -> Iterator[DescribedFrame]:
         """A dataset pass: every frame of ``reader`` read and described, the reading of the next frames overlapped
-        with the describing of the current one (a thread reads up to ``read_ahead`` frames ahead; decoding PNGs
-        releases the GIL).
+        with the describing of the current one.
+
+        With ``workers > 1`` (policy ``"auto"`` or ``"pool"``) whole frames go to the workers: each worker reads a
+        frame with its copy of the reader (sent once per pass) and describes it, so reading, which costs about as
+        much as describing, is shared between the cores too; up to ``workers + read_ahead`` frames are in flight,
+        and each frame's arrays come back through a file in :attr:`shm_dir` (a RAM file system, mapped, not
+        copied). A reader that cannot be pickled, ``policy="local"`` and ``workers=1`` read on a thread of the
+        calling process instead (up to ``read_ahead`` frames ahead; decoding PNGs mostly releases the GIL) while
+        the calling process describes.
 
         Yields a :class:`DescribedFrame` per decodable frame, in ``frame_ids`` order (default: all of the reader's),
         describing the frame's evaluated instances (``frame.instances``; ignored classes are not described). Like
@@ -532,7 +546,7 @@ class FrameDescriber:
                 pending.append((fid, pool.submit(_pass_task, token, fid)))
 
         try:
-            for f in [pool.submit(_install_pickled_reader, token, blob) for _ in range(self.workers)]:
+            for f in [pool.submit(_install_pickled_reader, token, blob, self.shm_dir) for _ in range(self.workers)]:
                 f.result()
             for _ in range(self.workers + read_ahead):
                 submit_next()
