@@ -223,6 +223,14 @@ def run(quick: bool = False) -> list[dict]:
     return rows
 
 
+def _load() -> float:
+    """The 1-minute load average now (other jobs on the machine make every wall time here longer)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return float("nan")
+
+
 def _stats(ms: list[float]) -> tuple[float, float]:
     a = np.asarray(ms, dtype=np.float64)
     return float(np.median(a)), float(np.percentile(a, 95))
@@ -252,7 +260,7 @@ def _same_results(a, b) -> bool:
 def realistic_frame_rows(quick: bool, palette) -> list[dict]:
     """Read / describe / pipelined-pass rows on the cached realistic frame sets (module docstring)."""
     from benchmarks.frames import frame_set
-    from thor2exp.data import UWISReader
+    from thor2exp.data import UWISReader, imageio
     from thor2exp.describe import DescribeParams, describe_frame
     from thor2exp.describer import FrameDescriber
 
@@ -275,12 +283,21 @@ def realistic_frame_rows(quick: bool, palette) -> list[dict]:
         med, p95 = _stats(wall)
         rows.append(result(f"{tag}: read (UWISReader.load)", med, "ms", target="<= 15 ms median", ok=med <= 15,
                            p95_ms=round(p95, 2), cpu_ms=round(float(np.median(cpu)), 2), occlusion=levels,
-                           objects_per_frame=round(n_obj, 2)))
+                           objects_per_frame=round(n_obj, 2), load_1min=_load()))
         serial = UWISReader(root, decode_threads=1)
         wall, cpu = _per_frame(lambda f: serial.load(f.frame_id), frames, passes)
         med, p95 = _stats(wall)
         rows.append(result(f"{tag}: read, one thread (decode_threads=1)", med, "ms", p95_ms=round(p95, 2),
-                           cpu_ms=round(float(np.median(cpu)), 2)))
+                           cpu_ms=round(float(np.median(cpu)), 2), load_1min=_load()))
+        spng = imageio._pyspng
+        imageio._pyspng = None  # the colour PNG by OpenCV too, as before libspng
+        try:
+            wall, cpu = _per_frame(lambda f: reader.load(f.frame_id), frames, passes)
+        finally:
+            imageio._pyspng = spng
+        med, p95 = _stats(wall)
+        rows.append(result(f"{tag}: read, every PNG by OpenCV (no libspng; for comparison)", med, "ms",
+                           p95_ms=round(p95, 2), cpu_ms=round(float(np.median(cpu)), 2), load_1min=_load()))
 
         def one(f):
             return describe_frame(f.rgb, f.depth_m, f.labels, f.intrinsics, params, palette, sorted(f.instances))
@@ -291,7 +308,7 @@ def realistic_frame_rows(quick: bool, palette) -> list[dict]:
         rows.append(result(f"{tag}: describe, one process (describe_frame)", one_med, "ms",
                            target="<= 25 ms median, <= 60 ms p95", ok=one_med <= 25 and one_p95 <= 60,
                            p95_ms=round(one_p95, 2), cpu_ms=round(float(np.median(cpu)), 2),
-                           cpu_p95_ms=round(float(np.percentile(cpu, 95)), 2)))
+                           cpu_p95_ms=round(float(np.percentile(cpu, 95)), 2), load_1min=_load()))
         same = True
         for policy in ("pool", "auto"):
             with FrameDescriber(params, palette, workers=2, policy=policy) as d:
@@ -308,19 +325,27 @@ def realistic_frame_rows(quick: bool, palette) -> list[dict]:
                 pool_med = med
                 rows.append(result(f"{tag}: describe, pool of 2 (FrameDescriber workers=2, policy=pool)", med, "ms",
                                    p95_ms=round(p95, 2), cpu_ms_main=round(float(np.median(cpu)), 2),
-                                   same_as_describe_frame=bool(same)))
+                                   same_as_describe_frame=bool(same), load_1min=_load()))
             else:
                 best = min(one_med, pool_med)
                 rows.append(result(f"{tag}: describe, FrameDescriber workers=2 (default policy=auto)", med, "ms",
                                    target="<= 1.1 x min(one process, pool)", ok=med <= 1.1 * best and same,
                                    p95_ms=round(p95, 2), frames_pool=counts["pool"], frames_local=counts["local"],
-                                   same_as_describe_frame=bool(same)))
-        for workers in (2, 1):
-            with FrameDescriber(params, palette, workers=workers) as d:
-                t0 = time.perf_counter()
-                n = sum(1 for _ in d.describe_reader(UWISReader(root)))
+                                   same_as_describe_frame=bool(same), load_1min=_load()))
+        for workers, policy in ((2, "auto"), (2, "local"), (1, "auto")):
+            with FrameDescriber(params, palette, workers=workers, policy=policy) as d:
+                t0, c0 = time.perf_counter(), time.process_time()
+                got = [item.result for item in d.describe_reader(UWISReader(root))]
+                n = len(got)
                 per = (time.perf_counter() - t0) * 1e3 / max(n, 1)
-            rows.append(result(f"{tag}: dataset pass, read + describe pipelined (describe_reader, workers={workers})",
-                               per, "ms/frame", target="<= 35 ms per frame" if workers == 2 else None,
-                               ok=per <= 35 if workers == 2 else None, frames=n))
+                cpu = (time.process_time() - c0) * 1e3 / max(n, 1)
+            same = n == len(refs) and all(_same_results(a, b) for a, b in zip(got, refs))
+            how = {(2, "auto"): "workers=2: frames read and described in the workers",
+                   (2, "local"): "workers=2, policy=local: read on a thread, described here",
+                   (1, "auto"): "workers=1: read on a thread, described here"}[(workers, policy)]
+            main = workers == 2 and policy == "auto"
+            rows.append(result(f"{tag}: dataset pass, read + describe pipelined (describe_reader, {how})",
+                               per, "ms/frame", target="<= 35 ms per frame" if main else "same results",
+                               ok=(per <= 35 and same) if main else same, frames=n, cpu_ms_main=round(cpu, 2),
+                               same_as_describe_frame=bool(same), load_1min=_load()))
     return rows

@@ -390,8 +390,12 @@ def _face_curvature(pts: np.ndarray, radius: float, compat: bool) -> np.ndarray:
     # point; entries of different points may interleave. With the pairs sorted by (i, j): the (owner j, other i)
     # entries list, for each j, its smaller neighbours ascending; then the point itself; then the (owner i,
     # other j) entries its larger neighbours ascending. One sort of the n * i + j keys instead of a lexsort of
-    # both directions (~5x faster, the same sums bit for bit).
-    key = np.sort(pairs[:, 0].astype(np.int64) * n + pairs[:, 1])
+    # both directions (~5x faster, the same sums bit for bit). The keys are sorted as int32 where they fit (~1.7x
+    # faster than int64; the same sorted values).
+    if n * n < 2 ** 31:
+        key = np.sort(pairs[:, 0].astype(np.int32) * np.int32(n) + pairs[:, 1].astype(np.int32)).astype(np.int64)
+    else:  # pragma: no cover (faces of more than 46,340 points)
+        key = np.sort(pairs[:, 0].astype(np.int64) * n + pairs[:, 1])
     lo, hi = np.divmod(key, n)
     ar = np.arange(n, dtype=np.int64)
     owner = np.concatenate([hi, ar, lo])
