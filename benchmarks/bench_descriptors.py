@@ -22,13 +22,16 @@
   (``benchmarks/frames.py``; generated once and cached under ``$THOR2EXP_OUTPUTS/bench_frames``): 36 frames of the
   procedural objects (every occlusion level and category, both environments) and 72 frames of the real scanned
   meshes of ``../shared/assets/meshes`` (skipped when absent); ``--quick``: 6 frames of each. Through the public
-  API, per frame: reading (``UWISReader.load``), describing the evaluated instances in one process
-  (``describe_frame``), on a pool of 2 (``FrameDescriber(workers=2, policy="pool")``) and with the default
-  measured policy (``policy="auto"``), and the pipelined dataset pass (``FrameDescriber.describe_reader``: read
-  ahead on a thread while describing) as wall time per frame. Medians and 95th percentiles over the frames (each
-  frame the fastest of its passes: 2 passes, 1 with ``--quick``). Targets (issue 10, 2 quiet cores): read <= 15 ms
-  median, describe <= 25 ms median / <= 60 ms p95, pass <= 35 ms per frame, and the default describer never
-  slower than one process.
+  API, per frame: reading (``UWISReader.load``; also with one decoding thread, and with every PNG decoded by
+  OpenCV as before libspng), describing the evaluated instances in one process (``describe_frame``), on a pool of
+  2 (``FrameDescriber(workers=2, policy="pool")``) and with the default measured policy (``policy="auto"``), and
+  the pipelined dataset pass (``FrameDescriber.describe_reader``) as wall time per frame: with 2 workers (whole
+  frames read and described in the workers), with ``policy="local"`` and with ``workers=1`` (a thread reads ahead
+  while the calling process describes); every pass's results are checked equal to ``describe_frame``'s. Medians
+  and 95th percentiles over the frames (each frame the fastest of its passes: 2 passes, 1 with ``--quick``), the
+  process's CPU time beside them and the 1-minute load average on every row. Targets (issue 10, 2 quiet cores):
+  read <= 15 ms median, describe <= 25 ms median / <= 60 ms p95, pass <= 35 ms per frame, and the default
+  describer never slower than one process.
 
 Each median is a wall-clock time; ``cpu_ms`` beside it is this process's CPU time, which is the better
 figure when other jobs share the machine. ``python benchmarks/run.py descriptors [--quick]``.
