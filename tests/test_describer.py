@@ -226,6 +226,26 @@ def test_mode_policy_probes_the_other_way():
     assert seen == ["pool", "local", "pool", "local"]
 
 
+def test_mode_policy_compares_wall_per_cpu_second():
+    """With the objects' CPU time recorded, auto compares wall time per CPU second, not raw wall times: a costly
+    first frame (the flow rule) on the pool no longer makes the pool look slower than a cheap frame described here."""
+    from thor2exp.describer import _ModePolicy
+
+    raw, per_cpu = _ModePolicy("auto", probe_every=1000), _ModePolicy("auto", probe_every=1000)
+    for p, with_cpu in ((raw, False), (per_cpu, True)):
+        assert p.choose(10_000, 4) == "pool"
+        p.record("pool", 10_000, 0.500, 0.900 if with_cpu else None)   # a heavy frame, on 2 workers: 0.56 s per CPU s
+        assert p.choose(10_000, 4) == "local"
+        p.record("local", 10_000, 0.050, 0.048 if with_cpu else None)  # a light frame, here: 1.04 s per CPU s
+    assert raw.choose(10_000, 4) == "local"      # 0.5 s vs 0.05 s: the frames' costs, not the modes, differ
+    assert per_cpu.choose(10_000, 4) == "pool"   # per CPU second the pool is ~2x faster
+    for _ in range(4):  # later: the pool's overhead dominates small frames (ratio falls with the work)
+        for work, ratio in ((2_000, 3.0), (50_000, 0.6)):
+            per_cpu.record("pool", work, ratio * 0.01, 0.01)
+            per_cpu.record("local", work, 1.0 * 0.01, 0.01)
+    assert per_cpu.choose(2_000, 4) == "local" and per_cpu.choose(50_000, 4) == "pool"
+
+
 def _uwis_tree(root):
     """Demo frames (six boxes / cylinders, 1280 x 720) written in the UW-IS layout; instance 6 is an ignored class."""
     import yaml

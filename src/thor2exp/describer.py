@@ -100,8 +100,12 @@ def _ping() -> int:
     return os.getpid()
 
 
-def _describe_task(window: FrameWindow, instance_id: int, intrinsics: Intrinsics) -> ObjectDescriptor | ObjectSkip:
-    return describe_window(window, instance_id, intrinsics, _WORKER["params"], _WORKER["palette"])
+def _describe_task(window: FrameWindow, instance_id: int, intrinsics: Intrinsics
+                   ) -> tuple[ObjectDescriptor | ObjectSkip, float]:
+    # The outcome and this worker's CPU seconds for it (the auto policy's measure of the object's own work).
+    c0 = time.thread_time()
+    out = describe_window(window, instance_id, intrinsics, _WORKER["params"], _WORKER["palette"])
+    return out, time.thread_time() - c0
 
 
 def _pickled_reader(reader: "FrameReader") -> bytes | None:
@@ -306,12 +310,15 @@ class _Fit:
         self.w, self.x, self.y = d * self.w + 1.0, d * self.x + x, d * self.y + y
         self.xx, self.xy = d * self.xx + x * x, d * self.xy + x * y
 
-    def predict(self, x: float) -> float:
+    def predict(self, x: float, proportional: bool = True) -> float:
         mx, my = self.x / self.w, self.y / self.w
         var = self.xx / self.w - mx * mx
         if self.count >= 4 and var > 0.01 * mx * mx:
-            b = max((self.xy / self.w - mx * my) / var, 0.0)
+            b = (self.xy / self.w - mx * my) / var
+            b = max(b, 0.0) if proportional else b  # a time grows with the work; a ratio may fall with it
             return max(my + b * (x - mx), 0.0)
+        if not proportional:
+            return my
         return my * x / mx if mx > 0 else my  # few or alike frames: time proportional to the work
 
 
@@ -320,7 +327,12 @@ class _ModePolicy:
 
     ``"pool"`` / ``"local"`` always; ``"auto"`` measures. Frames with fewer than two objects to describe stay in the
     calling process (nothing to share). Otherwise each mode's wall time per frame is fitted against the frame's work
-    (the pixels of its objects' bounding boxes, known before any object is described): the first frames alternate
+    (the pixels of its objects' bounding boxes, known before any object is described). When :meth:`record` is
+    given the CPU time the frame's objects took (the calling thread's when described here, the sum of the workers'
+    when on the pool), the fitted value is the wall time per CPU second instead: how much of the objects' own work
+    each mode turns into waiting. That ratio does not depend on how costly the frame's objects happened to be (a
+    frame where the flow rule runs costs several times a plain one of the same size), so one frame of each mode
+    already compares them fairly, where raw wall times of two different frames did not. The first frames alternate
     between the modes until each has ``explore`` (default one: exploring costs the slower mode's time on every
     frame it lasts), then every frame takes the mode predicted faster for its work (proportional to the work until
     a mode has four frames, then the fitted line), and every ``probe_every``-th frame the other one, so the choice
@@ -335,6 +347,7 @@ class _ModePolicy:
         self.fits = {"pool": _Fit(), "local": _Fit()}
         self.frames = 0
         self.used = {"pool": 0, "local": 0}
+        self.ratios = False
 
     def choose(self, work: int, n_objects: int) -> str:
         if self.policy != "auto":
@@ -345,15 +358,19 @@ class _ModePolicy:
         pool, local = self.fits["pool"], self.fits["local"]
         if pool.count < self.explore or local.count < self.explore:
             return "pool" if pool.count <= local.count else "local"
-        best = "pool" if pool.predict(work) < local.predict(work) else "local"
+        prop = not self.ratios
+        best = "pool" if pool.predict(work, prop) < local.predict(work, prop) else "local"
         if self.frames % self.probe_every == 0:
             return "local" if best == "pool" else "pool"
         return best
 
-    def record(self, mode: str, work: int, seconds: float) -> None:
+    def record(self, mode: str, work: int, seconds: float, cpu: float | None = None) -> None:
         self.used[mode] += 1
-        if self.policy == "auto":
-            self.fits[mode].add(float(work), seconds)
+        if self.policy != "auto":
+            return
+        if cpu is not None:
+            self.ratios = True  # every frame of a describer reports its CPU, so the fits stay in one unit
+        self.fits[mode].add(float(work), seconds / max(cpu, 1e-6) if self.ratios and cpu is not None else seconds)
 
 
 def _shutdown(pool: ProcessPoolExecutor) -> None:
@@ -391,8 +408,9 @@ class FrameDescriber:
     The pool wins when a frame has enough work to share and a core is free for each worker; it loses on small
     frames (sending the windows and collecting the results costs more than half the frame) and on a machine
     whose cores are busy with other work, where two workers only queue behind it. ``"auto"`` tries each mode on
-    one frame, then fits each mode's wall time against the frame's work (the pixels of its objects' bounding
-    boxes), probes the other mode every 16th frame, and keeps frames with one object in the calling process. :attr:`mode_counts` tells how many frames
+    one frame, then fits each mode's wall time per CPU second of the objects' own work against the frame's work
+    (the pixels of its objects' bounding boxes), probes the other mode every 16th frame, and keeps frames with one
+    object in the calling process. :attr:`mode_counts` tells how many frames
     went each way.
 
     Use it as a context manager or call :meth:`close`; a describer that is garbage-collected shuts its pool
@@ -478,10 +496,12 @@ class FrameDescriber:
         work = sum((b[1] - b[0]) * (b[3] - b[2]) for k, b in boxes.items() if k in set(ids))
         mode = self._policy.choose(work, sum(k in boxes for k in ids))
         if mode == "local":
+            c0 = time.thread_time()
             res = describe_planned(rgb, depth_m, labels, intrinsics, boxes, ids, self.params, self.palette)
+            cpu = time.thread_time() - c0
         else:
-            res = self._describe_on_pool(rgb, depth_m, labels, intrinsics, boxes, ids)
-        self._policy.record(mode, work, time.perf_counter() - t0)
+            res, cpu = self._describe_on_pool(rgb, depth_m, labels, intrinsics, boxes, ids)
+        self._policy.record(mode, work, time.perf_counter() - t0, cpu)
         return res
 
     def describe_reader(self, reader: "FrameReader", frame_ids: Sequence[str] | None = None,
@@ -583,7 +603,8 @@ class FrameDescriber:
         return dict(self._policy.used)
 
     def _describe_on_pool(self, rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics,
-                          boxes: dict[int, tuple[int, int, int, int]], ids: list[int]) -> FrameResult:
+                          boxes: dict[int, tuple[int, int, int, int]], ids: list[int]) -> tuple[FrameResult, float]:
+        # The frame's result and the workers' CPU seconds for its objects.
         if self._pool is None:
             self._start()
         pool = self._pool
@@ -599,10 +620,13 @@ class FrameDescriber:
                     continue
                 window = object_window(rgb, depth_m, labels, boxes[k], compat)
                 futures[i] = pool.submit(_describe_task, window, k, intrinsics)
+            cpu = 0.0
             for i, f in futures.items():
-                outcomes[i] = _refreeze(f.result())
+                out, seconds = f.result()
+                outcomes[i] = _refreeze(out)
+                cpu += seconds
         except BrokenProcessPool:
             self._drop_pool()
             raise DescriberError("a worker process of the FrameDescriber died (killed, or out of memory) while "
                                  "describing this frame; the next call starts a fresh pool") from None
-        return frame_result(ids, outcomes)
+        return frame_result(ids, outcomes), cpu
