@@ -324,6 +324,6 @@ def test_describe_reader_pass_equals_frame_by_frame(tmp_path, workers):
                     assert x.dtype == y.dtype and np.array_equal(x, y) and x.flags.writeable
                 _same(a.result, b.result)
             assert d.mode_counts["pool"] == 3 * len(got) + 1 + len(got) + 1
-            assert reader.skips.by_reason["corrupt_input"] == 4 * 5  # the 4 full passes (frames never consumed: not)
+            assert reader.skips.by_reason["corrupt_input"] == 4 * 5  # counted on the 4 full passes only
     with FrameDescriber(DescribeParams(), None) as d, pytest.raises(DatasetError, match="000001_depth.png"):
         list(d.describe_reader(UWISReader(tmp_path, strict=True)))
