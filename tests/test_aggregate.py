@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from thor2exp.aggregate import IncomparableRuns, build_table, collect, main, to_latex, to_markdown
+from thor2exp.aggregate import IncomparableRuns, build_table, collect, main, to_latex, to_markdown, write_table
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -141,3 +141,54 @@ def test_vit_rows_sit_beside_the_thor_rows_with_their_note(tmp_path):
     assert "ViT,All,0.400000,0.141421,2" in (tmp_path / "table.csv").read_text()
     assert r"ViT & 40.0 $\pm$ 14.1" in (tmp_path / "table.tex").read_text()
     assert (tmp_path / "table.png").stat().st_size > 0
+
+
+def _predictions(job: Path, correct: dict[str, list[bool]], classes=("can_blue", "can_red", "can_blue", "mug")):
+    """A 06_eval/predictions.csv with one row per object (occlusion alternating 1 / 2) + one excluded row."""
+    head = ["frame_id", "instance_id", "true_class", "status", "occlusion"] + [f"{m}_label" for m in correct]
+    lines = [",".join(head)]
+    for i, cls in enumerate(classes):
+        labels = [cls if correct[m][i] else "wrong" for m in correct]
+        lines.append(",".join([f"f{i // 2}", str(i % 2), cls, "evaluated", "1" if i % 2 == 0 else "2", *labels]))
+    lines.append(",".join(["f9", "1", "mug", "no_view_facts", "1"] + [""] * len(correct)))
+    (job / "06_eval").mkdir(parents=True, exist_ok=True)
+    (job / "06_eval" / "predictions.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_the_bootstrap_interval_is_pooled_over_seeds(tmp_path):
+    groups = {"shape:can": {"accuracy": 0.5, "n": 3, "correct": 1, "classes": ["can_blue", "can_red"]},
+              "same_shape_groups": {"accuracy": 0.5, "n": 3, "correct": 1, "classes": ["can_blue", "can_red"]}}
+    for num, seed, thor in ((0, 1, [True] * 4), (1, 2, [False] * 4)):
+        job = _job(tmp_path, num, seed, acc={"thor": float(thor[0]), "m2_only": 0.5, "thor2": 0.75},
+                   shape_groups={m: groups for m in ("thor", "m2_only", "thor2")})
+        # THOR: all right in seed 1, all wrong in seed 2 -> every object is right in half of the seeds: a pooled
+        # resample of objects is always 50 % (a bootstrap over seed x object pairs would not be)
+        _predictions(job, {"thor": thor, "m2_only": [True, False, True, False], "thor2": [True, True, True, False]})
+    t = build_table(collect(tmp_path))
+    cols = list(t.columns)
+    iv = dict(zip([label for label, _ in t.rows], t.intervals))
+    assert iv["THOR"][cols.index("All")] == (0.5, 0.5)
+    assert iv["THOR2"][cols.index("occlusion=1")] == (1.0, 1.0)      # objects 0, 2: right in both seeds
+    assert iv["THOR"][cols.index("occlusion=1")] == (0.5, 0.5)
+    lo, hi = iv["THOR2"][cols.index("All")]
+    assert 0.25 <= lo < 0.75 < hi <= 1.0                              # around the mean 0.75
+    lo, hi = iv["M2 only"][cols.index("same-shape groups")]          # objects 0 (right), 1 (wrong), 2 (right)
+    assert 0.0 <= lo < 2 / 3 < hi <= 1.0 and iv["M2 only"][cols.index("shape:can")] == (lo, hi)
+    assert build_table(collect(tmp_path)).intervals == t.intervals    # seeded: the same table twice
+    md = to_markdown(t)
+    assert "95 % bootstrap interval (%) pooled over seeds [1, 2]" in md and "| THOR | [50.0, 50.0] |" in md
+    assert "[50.0, 50.0]" in to_latex(t)
+    write_table(t, tmp_path / "out", plot=False)
+    assert "THOR,All,0.500000,0.707107,2,0.500000,0.500000" in (tmp_path / "out" / "table.csv").read_text()
+
+
+def test_no_pooled_interval_when_seeds_evaluated_other_objects_or_lack_predictions(tmp_path):
+    a, b = _job(tmp_path, 0, 1), _job(tmp_path, 1, 2)
+    _predictions(a, {"thor": [True] * 4, "m2_only": [True] * 4, "thor2": [True] * 4})
+    t = build_table(collect(tmp_path))
+    assert all(c is None for row in t.intervals for c in row)
+    assert any("THOR: no pooled bootstrap interval (no 06_eval/predictions.csv" in f for f in t.footer)
+    _predictions(b, {"thor": [True] * 3, "m2_only": [True] * 3, "thor2": [True] * 3}, classes=("can_blue",) * 3)
+    t = build_table(collect(tmp_path))
+    assert all(c is None for row in t.intervals for c in row)
+    assert "THOR2: no pooled bootstrap interval (the seeds evaluated different objects)" in to_markdown(t)

@@ -3,7 +3,9 @@
 A job folder is any folder under SWEEP_DIR holding ``.hydra/config.yaml`` (Hydra writes it before the job runs) or
 ``run_summary.json`` (written when the job finished). Rows = method (THOR, M2 only, THOR2) × ablation, columns =
 the conditions of the evaluation (All, environment × occlusion, ...) and, for the procedural objects, the
-same-shape / different-colour groups; a cell is mean ± std (sample std, ddof = 1) over the seeds.
+same-shape / different-colour groups; a cell is mean ± std (sample std, ddof = 1) over the seeds. A second table
+gives the 95 % bootstrap interval pooled over seeds (:func:`pooled_intervals`: the objects, the same in every seed,
+are resampled; each resampled object counts with its correctness averaged over the seeds).
 
 Comparability: every finished run must have the same experiment, evaluation dataset and class list, and the runs of
 one row the same descriptor / colour-network keys; otherwise :class:`IncomparableRuns` names the field and both
@@ -28,7 +30,7 @@ import yaml
 from .errors import Thor2Error
 from .runinfo import atomic_write_text
 
-__all__ = ["IncomparableRuns", "Table", "collect", "build_table", "write_table", "main"]
+__all__ = ["IncomparableRuns", "Table", "collect", "build_table", "pooled_intervals", "write_table", "main"]
 
 METHOD_NAMES = {"thor": "THOR", "m2_only": "M2 only", "thor2": "THOR2", "vit": "ViT"}
 _METHOD_ORDER = ("thor", "m2_only", "thor2", "vit")
@@ -55,6 +57,9 @@ class Table:
     rows: tuple[tuple[str, tuple[tuple[float | None, float | None, int], ...]], ...]  # label, (mean, std, n)
     seeds: tuple[int, ...]
     footer: tuple[str, ...]
+    #: per row, per column: the pooled 95 % bootstrap interval (lo, hi) or None (:func:`pooled_intervals`)
+    intervals: tuple[tuple[tuple[float, float] | None, ...], ...] = ()
+    resamples: int = 0
 
 
 def collect(sweep_dir: str | Path) -> list[Run]:
@@ -158,8 +163,114 @@ def build_table(runs: Sequence[Run]) -> Table:
                 footer.append(f"{_row_label(method, abl)}: seed(s) {missing} missing (mean over {sorted(have)} only)")
     # the runs' own warnings (e.g. that the ViT row is a tiny ViT, not the paper's ViT-B/16), once each
     footer += [f"note {n}" for n in sorted({str(n) for r in done for n in (r.summary.get("notes") or [])})]
+    row_keys = [(method, abl) for abl in abl_order
+                for method in sorted({m for (m, a) in cells if a == abl},
+                                     key=lambda m: (_METHOD_ORDER.index(m) if m in _METHOD_ORDER else 99, m))]
+    intervals, notes = pooled_intervals(done, row_keys, order, resamples=POOLED_RESAMPLES, seed=POOLED_SEED)
+    footer += notes
     experiment = str(done[0].summary.get("experiment"))
-    return Table(experiment, tuple(order), tuple(rows), tuple(all_seeds), tuple(footer))
+    return Table(experiment, tuple(order), tuple(rows), tuple(all_seeds), tuple(footer), intervals, POOLED_RESAMPLES)
+
+
+#: resamples and seed of the pooled bootstrap (fixed: the same sweep gives the same table)
+POOLED_RESAMPLES = 1000
+POOLED_SEED = 0
+
+
+def _predictions(folder: Path) -> tuple[list[str], list[dict[str, str]]] | None:
+    """Header and evaluated rows of a run folder's ``06_eval/predictions.csv`` (None when it has none)."""
+    path = folder / "06_eval" / "predictions.csv"
+    if not path.is_file():
+        return None
+    with path.open(newline="") as f:
+        rd = csv.DictReader(f)
+        rows = [r for r in rd if r.get("status") == "evaluated"]
+        return list(rd.fieldnames or []), rows
+
+
+def _column_mask(col: str, rows: Sequence[Mapping[str, str]], header: Sequence[str],
+                 shape_classes: Mapping[str, Sequence[str]]):
+    """Which objects a table column covers (a bool array), or None when predictions.csv cannot tell."""
+    import numpy as np
+
+    if col == "All":
+        return np.ones(len(rows), dtype=bool)
+    if col == "same-shape groups" or col.startswith("shape:"):
+        key = "same_shape_groups" if col == "same-shape groups" else col
+        if key not in shape_classes:
+            return None
+        members = set(shape_classes[key])
+        return np.array([r["true_class"] in members for r in rows], dtype=bool)
+    if "=" not in col:
+        return None
+    keys, values = col.split("=", 1)
+    keys, values = keys.split(","), values.split(",")
+    if len(keys) != len(values) or any(k not in header for k in keys):
+        return None
+    return np.array([all(r[k] == v for k, v in zip(keys, values)) for r in rows], dtype=bool)
+
+
+def pooled_intervals(runs: Sequence[Run], row_keys: Sequence[tuple[str, str]], columns: Sequence[str], *,
+                     resamples: int = POOLED_RESAMPLES, seed: int = POOLED_SEED, level: float = 0.95
+                     ) -> tuple[tuple[tuple[tuple[float, float] | None, ...], ...], list[str]]:
+    """The percentile bootstrap interval of every (row, column) accuracy, pooled over the seeds of the row.
+
+    For row (method, ablation) the runs of that ablation give a correctness matrix C (seeds × objects) from their
+    ``06_eval/predictions.csv`` (objects matched by frame and instance; every seed must have evaluated the same
+    objects). Each resample draws the column's objects with replacement (``numpy.random.default_rng([seed, row,
+    column])``) and takes the mean of C over the seeds and the drawn objects; the interval is the (1 ± level) / 2
+    quantiles of ``resamples`` such means. Its centre is the table's mean over seeds. Returns the intervals
+    (None where a run lacks predictions.csv, the objects differ or predictions.csv cannot tell a column's
+    objects) and footer notes naming why a row has none."""
+    import numpy as np
+
+    preds = {r.folder: _predictions(r.folder) for r in runs}
+    out, notes = [], []
+    a = (1.0 - level) / 2.0
+    for ri, (method, abl) in enumerate(row_keys):
+        label = _row_label(method, abl)
+        rs = [r for r in runs if r.ablation == abl and method in (r.summary or {}).get("accuracy", {})]
+        missing = [str(r.folder) for r in rs if preds[r.folder] is None or f"{method}_label" not in preds[r.folder][0]]
+        none = tuple(None for _ in columns)
+        if not rs or missing:
+            where = f"{missing[0]}" + (f" and {len(missing) - 1} more" if len(missing) > 1 else "") if missing else "-"
+            notes.append(f"{label}: no pooled bootstrap interval (no 06_eval/predictions.csv with {method}_label in "
+                         f"{where})")
+            out.append(none)
+            continue
+        header, rows0 = preds[rs[0].folder]
+        ident = lambda rows: [(r["frame_id"], r["instance_id"], r["true_class"]) for r in rows]
+        order0 = sorted(range(len(rows0)), key=lambda i: ident(rows0)[i])
+        ref = [ident(rows0)[i] for i in order0]
+        mat = []
+        for r in rs:
+            rows = preds[r.folder][1]
+            o = sorted(range(len(rows)), key=lambda i: ident(rows)[i])
+            if [ident(rows)[i] for i in o] != ref:
+                mat = None
+                break
+            mat.append([rows[i][f"{method}_label"] == rows[i]["true_class"] for i in o])
+        if mat is None:
+            notes.append(f"{label}: no pooled bootstrap interval (the seeds evaluated different objects)")
+            out.append(none)
+            continue
+        per_object = np.asarray(mat, dtype=np.float64).mean(axis=0)
+        rows_sorted = [rows0[i] for i in order0]
+        shape_classes = {g: cell["classes"] for g, cell in
+                         ((rs[0].summary.get("shape_groups") or {}).get(method) or {}).items() if "classes" in cell}
+        cells = []
+        for ci, col in enumerate(columns):
+            mask = _column_mask(col, rows_sorted, header, shape_classes)
+            p = per_object[mask] if mask is not None else np.empty(0)
+            if len(p) == 0:
+                cells.append(None)
+                continue
+            rng = np.random.default_rng([int(seed), ri, ci])
+            means = p[rng.integers(0, len(p), size=(int(resamples), len(p)))].mean(axis=1)
+            lo, hi = np.quantile(means, [a, 1.0 - a])
+            cells.append((float(lo), float(hi)))
+        out.append(tuple(cells))
+    return tuple(out), notes
 
 
 def _cell(mean, std, n) -> str:
@@ -174,17 +285,29 @@ def to_markdown(t: Table) -> str:
         lines.append(f"| {label} | " + " | ".join(_cell(*c) for c in cells) + " |")
     lines.append("")
     lines.append(f"Accuracy (%), mean ± std over seeds {list(t.seeds)} (experiment {t.experiment}).")
+    if any(c is not None for row in t.intervals for c in row):
+        lines += ["", "| method | " + " | ".join(t.columns) + " |", "|---|" + "---|" * len(t.columns)]
+        for (label, _), row in zip(t.rows, t.intervals):
+            lines.append(f"| {label} | " + " | ".join(_interval(c) for c in row) + " |")
+        lines += ["", f"95 % bootstrap interval (%) pooled over seeds {list(t.seeds)}: {t.resamples} resamples of the "
+                      f"objects, each counted with its correctness averaged over the seeds."]
     lines += [f"- {f}" for f in t.footer]
     return "\n".join(lines) + "\n"
+
+
+def _interval(c: tuple[float, float] | None) -> str:
+    return "–" if c is None else f"[{100 * c[0]:.1f}, {100 * c[1]:.1f}]"
 
 
 def to_csv(t: Table) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["method", "condition", "mean", "std", "n_seeds"])
-    for label, cells in t.rows:
-        for col, (m, s, n) in zip(t.columns, cells):
-            w.writerow([label, col, "" if m is None else f"{m:.6f}", "" if s is None else f"{s:.6f}", n])
+    w.writerow(["method", "condition", "mean", "std", "n_seeds", "pooled_ci95_lo", "pooled_ci95_hi"])
+    intervals = t.intervals or tuple(tuple(None for _ in t.columns) for _ in t.rows)
+    for (label, cells), ivs in zip(t.rows, intervals):
+        for col, (m, s, n), iv in zip(t.columns, cells, ivs):
+            w.writerow([label, col, "" if m is None else f"{m:.6f}", "" if s is None else f"{s:.6f}", n,
+                        "" if iv is None else f"{iv[0]:.6f}", "" if iv is None else f"{iv[1]:.6f}"])
     return buf.getvalue()
 
 
@@ -201,6 +324,13 @@ def to_latex(t: Table) -> str:
         lines.append(_tex(label) + " & " + " & ".join(_cell(*c).replace("±", r"$\pm$").replace("–", "--")
                                                       for c in cells) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
+    if any(c is not None for row in t.intervals for c in row):
+        lines += ["", r"% 95 % bootstrap interval pooled over seeds (objects resampled)",
+                  r"\begin{tabular}{l" + "c" * len(t.columns) + "}", r"\toprule",
+                  "Method & " + " & ".join(_tex(c) for c in t.columns) + r" \\", r"\midrule"]
+        for (label, _), row in zip(t.rows, t.intervals):
+            lines.append(_tex(label) + " & " + " & ".join(_interval(c).replace("–", "--") for c in row) + r" \\")
+        lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"
 
 

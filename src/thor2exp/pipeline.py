@@ -36,7 +36,8 @@ __all__ = ["run_pipeline", "shape_group_accuracy", "flatten_accuracy"]
 _KEYS = ("experiment", "seed", "data_root", "cache_dir", "workers", "progress", "render_job", "contact", "render",
          "colornet", "descriptor", "dataset", "model", "trainer", "logger", "split", "train", "train_stage", "eval",
          "rules", "expect_weights", "eval_stage", "ablation", "paths", "hydra", "vit")
-_TRAIN_STAGE_KEYS = ("family", "view_set", "layers", "batch_size", "num_workers", "group", "checkpoint_every_n_epochs")
+_TRAIN_STAGE_KEYS = ("family", "view_set", "layers", "batch_size", "num_workers", "group", "checkpoint_every_n_epochs",
+                     "jobs")
 _EVAL_STAGE_KEYS = ("batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method")
 _VIT_STAGE_KEYS = ("enabled", "model", "view_set", "crops", "train", "trainer", "batch_size", "eval_batch_size")
 RENDER_JOBS = ("both", "views")
@@ -74,9 +75,10 @@ def shape_group_accuracy(metrics: Mapping[str, Any], groups: Mapping[str, str]) 
         for g, classes in sorted(multi.items()):
             k = sum(int(pc.get(c, {}).get("correct", 0)) for c in classes)
             n = sum(int(pc.get(c, {}).get("n", 0)) for c in classes)
-            cols[f"shape:{g}"] = {"accuracy": None if n == 0 else k / n, "n": n, "correct": k}
+            cols[f"shape:{g}"] = {"accuracy": None if n == 0 else k / n, "n": n, "correct": k, "classes": classes}
             tot_k, tot_n = tot_k + k, tot_n + n
-        cols["same_shape_groups"] = {"accuracy": None if tot_n == 0 else tot_k / tot_n, "n": tot_n, "correct": tot_k}
+        cols["same_shape_groups"] = {"accuracy": None if tot_n == 0 else tot_k / tot_n, "n": tot_n, "correct": tot_k,
+                                     "classes": sorted(c for v in multi.values() for c in v)}
         out[method] = cols
     return out
 
@@ -174,7 +176,7 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         "view_set": ts["view_set"], "layers": ts["layers"], "library_dir": str(library_dir),
         "cache_dir": str(cache_dir), "seed": seed, "split": c.get("split"), "batch_size": ts["batch_size"],
         "num_workers": ts["num_workers"], "group": ts["group"], "prepare": True, "prepare_workers": workers,
-        "progress": progress, "checkpoint_every_n_epochs": ts["checkpoint_every_n_epochs"]})
+        "progress": progress, "checkpoint_every_n_epochs": ts["checkpoint_every_n_epochs"], "jobs": ts.get("jobs", 1)})
     if not train.get("trained"):
         skipped.append("05_train")
 
