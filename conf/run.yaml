@@ -64,6 +64,7 @@ train_stage:               # the other thor2-train keys
   num_workers: 0
   group: true
   checkpoint_every_n_epochs: 1
+  jobs: 1                  # groups trained at once in their own processes (weights identical to jobs: 1)
 # --- the RGB-D ViT baseline (stage 05b_vit, thor2-vit's keys; docs/vit.md): off unless an experiment enables it ---
 vit:
   enabled: false           # true: train a ViT on the training views' crops and add the method `vit` to the evaluation

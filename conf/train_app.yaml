@@ -41,6 +41,7 @@ prepare: true              # compute missing descriptors first (false: only load
 prepare_workers: 1
 progress: true
 checkpoint_every_n_epochs: 1   # last.ckpt for resuming an interrupted run
+jobs: 1                    # (family, view set) groups trained at once, one spawned process each (same weights)
 
 hydra:
   job:

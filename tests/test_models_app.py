@@ -121,6 +121,24 @@ def test_group_through_the_app_equals_one_model_at_a_time(lib, tmp_path):
         assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), v
 
 
+def test_groups_trained_in_parallel_processes_equal_the_sequential_run(lib, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    over = ("family=[m1,m2]", "view_set=front", "layers=[1,2]")
+    sa = run_train(compose_cfg(base_overrides(lib, a, *over, "jobs=1")), a / "run")
+    sb = run_train(compose_cfg(base_overrides(lib, b, *over, "jobs=2")), b / "run")
+    assert [(t["family"], t["layers"]) for t in sb["trained"]] == [(t["family"], t["layers"]) for t in sa["trained"]]
+    for fam in ("m1", "m2"):
+        for v in (1, 2):
+            wa = load_file(str(a / "library" / fam / "front" / f"L{v}" / "weights.safetensors"))
+            wb = load_file(str(b / "library" / fam / "front" / f"L{v}" / "weights.safetensors"))
+            assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), (fam, v)
+            ia = json.loads((a / "library" / fam / "front" / f"L{v}" / "model.json").read_text())
+            ib = json.loads((b / "library" / fam / "front" / f"L{v}" / "model.json").read_text())
+            assert ia["metrics"] == ib["metrics"] and ia["nonfinite_replaced"] == ib["nonfinite_replaced"] == 0
+    with pytest.raises(ConfigError, match="train_app.jobs=0"):
+        run_train(compose_cfg(base_overrides(lib, b, *over, "jobs=0")), b / "run2")
+
+
 def test_model_folder_errors(lib, tmp_path):
     over = base_overrides(lib, tmp_path, "family=m1", "view_set=side", "layers=[1]")
     run_train(compose_cfg(over), tmp_path / "run")

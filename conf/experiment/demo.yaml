@@ -3,6 +3,11 @@
 # occlusion level. A REDUCED recipe so that two seeds fit in ~15 minutes on 2 cores: a coarse view sphere
 # (45° azimuth x 40° polar = 40 views per object at 400 x 300; THOR: 5° x 5° at 800 x 600), 10 epochs of batch 64
 # instead of 100 of batch 32 (lr decay after epoch 6 instead of 50), one scene frame per condition (18 frames).
+# Speed without changing a weight: the six (family, view set) groups train two at a time in their own processes
+# (train_stage.jobs; byte-identical to jobs: 1) and the resume checkpoint is written every 5 epochs, not every
+# epoch (each one is ~150-250 MB per group). With only 10 epochs M1 is far from converged: its BatchNorm running
+# statistics still carry their initial values and its L >= 3 models have not learned (docs/experiments.md,
+# "Why M1 is weak in the demo"); THOR's numbers need THOR's recipe.
 experiment: demo
 dataset:                   # the evaluation set: our rendered scenes
   root: ${data_root}/scenes
@@ -24,6 +29,8 @@ train:
   decay_after_epoch: 6
 train_stage:
   batch_size: 64
+  jobs: 2
+  checkpoint_every_n_epochs: 5
 eval_stage:
   scenes_per_condition: 1
 # The demo's ViT row (stage 05b_vit): a TINY ViT trained BRIEFLY from random weights on the demo's synthetic crops,

@@ -40,7 +40,7 @@ class TrainingInterrupted(Thor2Error):
 
 _APP_KEYS = ("dataset", "descriptor", "colornet", "model", "train", "trainer", "logger", "hydra", "family",
              "view_set", "layers", "library_dir", "cache_dir", "seed", "split", "batch_size", "num_workers", "group",
-             "prepare", "prepare_workers", "progress", "checkpoint_every_n_epochs", "paths")
+             "prepare", "prepare_workers", "progress", "checkpoint_every_n_epochs", "jobs", "paths")
 TRAINER_NAMES = ("default", "gpu", "ddp")
 _TRAINER_KEYS = ("name", "accelerator", "devices", "strategy", "num_nodes", "precision", "deterministic",
                  "log_every_n_steps", "limit_train_batches", "limit_val_batches", "check_val_every_n_epoch",
@@ -219,6 +219,54 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
     return out
 
 
+def _group_cost(data: LibraryData, layers: Sequence[int]) -> int:
+    """Multiply-adds of one epoch of the first Dense layers (the bulk of the work): samples x inputs x 512."""
+    return len(data.datamodule.train_set) * sum(layers) * data.per_layer_dim
+
+
+def _train_worker(family: str, view_set: str, layers: list[int], c: Mapping[str, Any], run_dir: str,
+                  lib_dir: str) -> list[dict[str, Any]]:
+    """One group in a pool worker: reload the (already prepared) data, train, write the model folders."""
+    dataset = dict(c["dataset"])
+    data = library_data(family, view_set, dataset["root"], c["cache_dir"], descriptor=c.get("descriptor"),
+                        colornet=c.get("colornet"), split=c.get("split"), batch_size=int(c.get("batch_size", 32)),
+                        seed=int(c["seed"]), num_workers=int(c.get("num_workers", 0)), prepare=False, progress=False)
+    return _train_group(data, layers, dict(c, progress=False), Path(run_dir), Path(lib_dir), None)
+
+
+def _train_parallel(work: list[tuple[LibraryData, list[int]]], c: Mapping[str, Any], run_dir: Path, lib_dir: Path,
+                    bar, n_jobs: int) -> list[list[dict[str, Any]]]:
+    """Train the groups of ``work`` in ``n_jobs`` spawned processes, the largest first; results in ``work``'s order.
+
+    Every group seeds itself (``seed_everything``, its models' own generators, its loader's shuffle generator), so
+    its weights are byte-identical to a sequential run (tested). A SIGINT / SIGTERM reaches the workers through
+    :mod:`thor2exp.interrupt` (the app's handler terminates them); each keeps its last checkpoint for a resume."""
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from multiprocessing import get_context
+
+    order = sorted(range(len(work)), key=lambda i: -_group_cost(*work[i]))
+    results: list[list[dict[str, Any]] | None] = [None] * len(work)
+    pool = ProcessPoolExecutor(max_workers=min(n_jobs, len(work)), mp_context=get_context("spawn"))
+    try:
+        pending = {pool.submit(_train_worker, work[i][0].family, work[i][0].view_set, work[i][1], dict(c),
+                               str(run_dir), str(lib_dir)): i for i in order}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                i = pending.pop(fut)
+                results[i] = fut.result()
+                if bar is not None:
+                    bar.update(len(work[i][1]))
+    except BaseException:
+        from ..interrupt import stop_workers
+
+        pool.shutdown(wait=False, cancel_futures=True)
+        stop_workers()  # the other group's worker must not train on after a failure (its checkpoint stays)
+        raise
+    pool.shutdown(wait=True)
+    return [r or [] for r in results]
+
+
 def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     """Train (or skip / resume) every model of ``family`` × ``view_set`` × l; return and write the summary."""
     t0 = time.perf_counter()
@@ -243,6 +291,10 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                           f"{list(LOGGER_NAMES)} (conf/logger/<name>.yaml)")
     MLPParams.from_config(c.get("model"))
     TrainParams.from_config(c.get("train"))
+    n_jobs = c.get("jobs", 1)
+    if isinstance(n_jobs, bool) or not isinstance(n_jobs, int) or n_jobs < 1:
+        raise ConfigError(f"train_app.jobs={n_jobs!r}: an integer >= 1 (how many (family, view set) groups train at "
+                          f"once, each in its own process)")
     run_dir, lib_dir = Path(run_dir), Path(c["library_dir"])
     run_dir.mkdir(parents=True, exist_ok=True)
     rank = int(os.environ.get("LOCAL_RANK", os.environ.get("RANK", "0")))
@@ -273,17 +325,18 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n_todo, desc="models", unit="model", position=0, leave=True)
-    trained: list[dict[str, Any]] = []
+    work = [(data, layers) for data, _, todo in jobs if todo
+            for layers in ([todo] if bool(c.get("group", True)) else [[v] for v in todo])]
+    world = int(os.environ.get("WORLD_SIZE", "1"))
     try:
-        for data, want, todo in jobs:
-            if not todo:
-                continue
-            groups = [todo] if bool(c.get("group", True)) else [[v] for v in todo]
-            for layers in groups:
-                trained += _train_group(data, layers, c, run_dir, lib_dir, bar)
+        if n_jobs <= 1 or len(work) <= 1 or world > 1:
+            results = [_train_group(data, layers, c, run_dir, lib_dir, bar) for data, layers in work]
+        else:
+            results = _train_parallel(work, c, run_dir, lib_dir, bar, n_jobs)
     finally:
         if bar is not None:
             bar.close()
+    trained: list[dict[str, Any]] = [t for r in results for t in r]
     summary = {
         "library_dir": str(lib_dir),
         "jobs": [{"family": d.family, "view_set": d.view_set, "max_layers": d.max_layers, "layers": w,
