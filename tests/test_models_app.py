@@ -304,3 +304,26 @@ def test_sigint_and_sigterm_stop_without_a_model_folder_and_keep_the_checkpoint(
         assert proc.returncode != 0 and ckpt.exists(), (sig, err[-2000:])
         assert not (tmp_path / "library" / "m1" / "top" / "L1").exists()
         assert "no model folder was written" in err and str(ckpt) in err
+
+
+def test_ctrl_c_stops_parallel_groups_keeps_their_checkpoints_and_leaves_no_worker(lib, tmp_path):
+    over = base_overrides(lib, tmp_path, "family=m1", "view_set=[front,top]", "layers=[1]", "train.epochs=300",
+                          "jobs=2")
+    work = tmp_path / "library" / "m1"
+    ckpts = [work / vs / "_work" / "L1" / "last.ckpt" for vs in ("front", "top")]
+    proc = subprocess.Popen([sys.executable, "-m", "thor2exp.models", *over], env=_env(tmp_path), cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    t0 = time.time()
+    while not all(c.exists() for c in ckpts) and proc.poll() is None and time.time() - t0 < 180:
+        time.sleep(0.05)
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    workers = [int(p) for p in children if "resource_tracker" not in Path(f"/proc/{p}/cmdline").read_text()]
+    os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole process group
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0 and all(c.exists() for c in ckpts), err[-2000:]
+    assert "no model folder was written" in err and "m1/front/L1" in err and "m1/top/L1" in err, err[-2000:]
+    assert not any((work / vs / "L1").exists() for vs in ("front", "top"))
+    t0 = time.time()
+    while any(Path(f"/proc/{p}").exists() for p in workers) and time.time() - t0 < 15:
+        time.sleep(0.1)
+    assert len(workers) == 2 and not any(Path(f"/proc/{p}").exists() for p in workers), workers

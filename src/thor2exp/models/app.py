@@ -257,11 +257,17 @@ def _train_parallel(work: list[tuple[LibraryData, list[int]]], c: Mapping[str, A
                 results[i] = fut.result()
                 if bar is not None:
                     bar.update(len(work[i][1]))
-    except BaseException:
+    except BaseException as e:
         from ..interrupt import stop_workers
 
         pool.shutdown(wait=False, cancel_futures=True)
         stop_workers()  # the other group's worker must not train on after a failure (its checkpoint stays)
+        if isinstance(e, KeyboardInterrupt):  # thor2-train's Ctrl-C (thor2-run's handler raises Interrupted)
+            left = [f"{d.family}/{d.view_set}/{_run_name(v)}" for (d, v), r in zip(work, results) if r is None]
+            raise TrainingInterrupted(
+                f"training of {', '.join(left)} was interrupted (KeyboardInterrupt); no model folder was written for "
+                f"them. Rerun the same command to resume from their checkpoints under "
+                f"{lib_dir}/<family>/<view_set>/_work/") from e
         raise
     pool.shutdown(wait=True)
     return [r or [] for r in results]
