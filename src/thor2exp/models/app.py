@@ -116,7 +116,7 @@ class _EpochCheckpoint:
                 if (trainer.current_epoch + 1) % every and trainer.current_epoch + 1 != trainer.max_epochs:
                     return
                 tmp = path.with_name(path.name + ".tmp")
-                trainer.save_checkpoint(str(tmp))
+                trainer.save_checkpoint(str(tmp), weights_only=False)  # optimizer + loops too: a rerun resumes
                 if trainer.is_global_zero:
                     os.replace(tmp, path)
                 trainer.strategy.barrier("thor2exp-checkpoint")

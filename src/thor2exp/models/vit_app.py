@@ -102,7 +102,7 @@ def _epoch_checkpoint(path: Path):
             if trainer.fast_dev_run or not trainer.is_global_zero:
                 return
             tmp = path.with_suffix(".tmp")
-            trainer.save_checkpoint(str(tmp))
+            trainer.save_checkpoint(str(tmp), weights_only=False)  # optimizer + loops too: a rerun resumes
             os.replace(tmp, path)
 
     return EpochCheckpoint()
@@ -226,7 +226,7 @@ def run_vit(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         ckpt = work / "last.ckpt"
         resume = ckpt.is_file() and not fast
         if resume:
-            saved = torch.load(str(ckpt), map_location="cpu", weights_only=False).get("hyper_parameters", {})
+            saved = torch.load(str(ckpt), map_location="cpu", weights_only=True).get("hyper_parameters", {})
             if {k: saved.get(k) for k in hparams} != json.loads(json.dumps(hparams)):
                 raise ConfigError(f"{ckpt}: the interrupted run had other settings; delete {work} to start afresh")
         module = ViTModule(**hparams)
@@ -234,7 +234,7 @@ def run_vit(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         trainer = L.Trainer(max_epochs=train_cfg.epochs, logger=logger, callbacks=[_epoch_checkpoint(ckpt)],
                             enable_checkpointing=False, num_sanity_val_steps=0, default_root_dir=str(work),
                             enable_progress_bar=bool(c["progress"]), **tk)
-        trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt) if resume else None)
+        trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt) if resume else None, weights_only=True)
         if not fast and trainer.current_epoch < train_cfg.epochs:
             raise KeyboardInterrupt(f"ViT training {c['name']} stopped at epoch {trainer.current_epoch}; rerun to "
                                     f"resume from {ckpt}")
