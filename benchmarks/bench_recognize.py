@@ -6,10 +6,10 @@ THOR2 (M1 + M2, A17 fusion) with THOR's rule step: real :class:`~thor2exp.models
 architecture, random weights; the speed does not depend on the weights) for every family × view set × L = 1..7
 at the real input sizes (M1 7 × 1024, M2 7 × (1024 + n_c · 31)), 17 classes, run by the project's
 :class:`~thor2exp.eval.library.LibraryPredictor` as ``Recognizer.load`` sets it up: one forward pass per
-(family, view set, L) with every object that needs it, one after another, torch on 1 thread (a few rows per
-call: a second torch thread only adds synchronisation, ~100x slower per call on a loaded machine).
-``median_stage_models_2threads_ms``: the same passes on 2 model threads (``model_threads=2``), measured frame by
-frame alternating with the default recogniser.
+(family, view set, L) with every object that needs it, the passes of different models on 2 threads (the
+default ``model_threads=2``), torch on 1 thread each (a few rows per call: torch's own threads only add
+synchronisation, ~100x slower per call on a loaded machine). ``median_stage_models_1thread_ms``: the same passes
+one after another (``model_threads=1``), measured frame by frame alternating with the default recogniser.
 
 * ``median_recognize_frame_ms`` (target <= 60 ms) and ``p95_recognize_frame_ms``: wall time of one
   ``recognizer(rgb, depth, labels, K)`` call;
@@ -70,15 +70,15 @@ def run(quick: bool = False) -> list[dict]:
     possible = np.random.default_rng(0).random((len(CLASSES), 8)) < 0.5
     rows: list[dict] = []
     describer = FrameDescriber(params, palette, workers=2)
-    # the forward passes as Recognizer.load runs them (model_threads=1), and on 2 model threads for comparison;
+    # the forward passes as Recognizer.load runs them (model_threads=2), and on 1 thread for comparison;
     # the two recognisers alternate frame by frame, so both see the same machine load
     recs = {t: Recognizer(describer, LibraryPredictor(models, threads=t), EvalParams(methods=("thor2",)), possible)
-            for t in (1, 2)}
+            for t in (2, 1)}
     for rec in recs.values():
         for _ in range(3):
             out = rec(rgb, depth, labels, K)
     n_ok = sum(r.recognised for r in out)
-    assert [r.label for r in recs[1](rgb, depth, labels, K)] == [r.label for r in out]
+    assert [r.label for r in recs[2](rgb, depth, labels, K)] == [r.label for r in out]
     walls = {t: [] for t in recs}
     stages = {t: {k: [] for k in ("describe", "features", "models", "decision")} for t in recs}
     for _ in range(rep):
@@ -91,16 +91,16 @@ def run(quick: bool = False) -> list[dict]:
     for rec in recs.values():
         rec.predictor.close()
     describer.close()
-    stages_2 = stages[2]
-    walls, stages = walls[1], stages[1]
+    stages_1 = stages[1]
+    walls, stages = walls[2], stages[2]
     med = statistics.median(walls) * 1e3
     rows.append(result("median_recognize_frame_ms", med, "ms", "<= 60 ms", med <= 60, objects=len(out),
                        recognised=n_ok, repeats=rep, note="1280x720, 6 objects, FrameDescriber 2 workers, THOR2"))
     rows.append(result("p95_recognize_frame_ms", _pct(walls, 95) * 1e3, "ms"))
     for k, v in stages.items():
         rows.append(result(f"median_stage_{k}_ms", statistics.median(v) * 1e3, "ms"))
-    rows.append(result("median_stage_models_2threads_ms", statistics.median(stages_2["models"]) * 1e3, "ms",
-                       note="the same passes on 2 model threads (LibraryPredictor threads=2)"))
+    rows.append(result("median_stage_models_1thread_ms", statistics.median(stages_1["models"]) * 1e3, "ms",
+                       note="the same passes one after another (LibraryPredictor threads=1)"))
     # the describe stage split, in one process (one thread): clouds, then descriptors + view facts
     boxes = instance_boxes(labels)
     tc, td = [], []

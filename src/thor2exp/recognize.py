@@ -195,7 +195,7 @@ class Recognizer:
     def load(cls, path: str | Path, method: str = "thor2", *, workers: int = 1, fusion: str = "final",
              layer_source: str = "view", rules: Mapping[str, Any] | None = None,
              describe: Mapping[str, Any] | None = None, colornet_dir: str | Path | None = None,
-             start_method: str = "spawn", backend: str = "torch", model_threads: int = 1,
+             start_method: str = "spawn", backend: str = "torch", model_threads: int = 2,
              torch_threads: int | None = 1) -> "Recognizer":
         """A recogniser over ``path`` (a thor2-train run folder or its library folder).
 
@@ -205,9 +205,9 @@ class Recognizer:
         ``colornet_dir``: a folder holding the colour network ``<key>/``; ``workers``: describer processes;
         ``backend``: ``torch`` (the safetensors weights) or ``onnx`` (the ``model.onnx`` files written by
         :func:`thor2exp.onnx_export.export_onnx`, run by onnxruntime); ``model_threads``: forward passes of
-        different models run concurrently on that many threads (default 1: on the shared 2-core machine 2 threads
-        did not make the end-to-end frame faster, docs/recognize.md; try 2 where a core is free after the
-        describe stage); ``torch_threads``: ``torch.set_num_threads`` for this process (default
+        different models run concurrently on that many threads (default 2: on a quiet 2-core machine the model
+        stage takes 17-21 ms on 2 threads vs 29-33 ms on 1; on a machine loaded by other jobs 1 can be faster,
+        docs/recognize.md); ``torch_threads``: ``torch.set_num_threads`` for this process (default
         1: a frame's passes have a few rows each, where torch's own threads only add synchronisation; measured in
         docs/recognize.md), None leaves torch's setting alone.
         """
