@@ -39,7 +39,7 @@ batch_size: 1024
 frames_per_unit: 64
 figures: true              # confusion matrices, reliability diagram, Fig. 4-style scenes
 scenes_per_condition: 2    # frames per occlusion level drawn with green / red boxes (0 = none)
-scene_method: null         # null = the last method (thor2 by default)
+scene_method: null         # null = thor2 when evaluated, else the last of thor / m2_only (the ViT only when alone)
 progress: false
 vit: null                  # a thor2-vit model folder (model.json) or run folder: adds the method `vit` (the RGB-D ViT
                            # on the crops of the same objects; all methods are then scored on their common objects)

@@ -225,3 +225,11 @@ def test_external_vit_method_is_scored_on_the_common_objects(tmp_path):
     with pytest.raises(ConfigError, match="predictions for"):
         evaluate_arrays(objs, TablePredictor(), x, params, None, 7,
                         external={"vit": ExternalMethod(lab[:3], np.ones(3), ("",) * 3)})
+
+
+def test_scene_figures_show_thor2_not_the_appended_vit():
+    from thor2exp.eval.outputs import default_scene_method
+
+    assert default_scene_method(["thor", "m2_only", "thor2", "vit"]) == "thor2"
+    assert default_scene_method(["thor", "m2_only", "vit"]) == "m2_only"
+    assert default_scene_method(["vit"]) == "vit"

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..runinfo import atomic_write_bytes, atomic_write_text
 from .decision import FAMILIES, PATHS, VIEW_SETS
-from .evaluate import EvalResult
+from .evaluate import EXTERNAL_METHODS, EvalResult
 
 __all__ = ["CONDITION_COLUMNS", "prediction_rows", "write_predictions", "write_metrics", "format_table",
            "plot_confusion", "plot_reliability", "plot_scenes", "write_outputs"]
@@ -204,6 +204,16 @@ def plot_reliability(calib: Mapping[str, Mapping[str, Any]], path: Path) -> Path
     return _save(fig, path)
 
 
+def default_scene_method(methods: Sequence[str]) -> str:
+    """The method the Fig. 4 scenes show when ``scene_method`` is null: THOR2 when it was evaluated (the paper's
+    figure), else the last of the project's own methods (an external one such as the ViT only when alone)."""
+    methods = list(methods)
+    if "thor2" in methods:
+        return "thor2"
+    own = [m for m in methods if m not in EXTERNAL_METHODS]
+    return (own or methods)[-1]
+
+
 def plot_scenes(res: EvalResult, frames: Mapping[str, Any], method: str, path_dir: Path,
                 per_condition: int = 2, condition_key: str = "occlusion") -> list[Path]:
     """The paper's Fig. 4: per condition value the first ``per_condition`` frames (sorted ids), each object with
@@ -262,6 +272,6 @@ def write_outputs(res: EvalResult, run_dir: Path, figures: bool = True,
         if res.metrics.get("calibration"):
             paths["reliability"] = str(plot_reliability(res.metrics["calibration"], fig_dir / "reliability.png"))
         if frames and scenes_per_condition > 0:
-            method = scene_method or list(res.methods)[-1]
+            method = scene_method or default_scene_method(res.methods)
             paths["scenes"] = [str(p) for p in plot_scenes(res, frames, method, fig_dir, scenes_per_condition)]
     return paths
