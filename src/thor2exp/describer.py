@@ -108,21 +108,16 @@ def _describe_task(window: FrameWindow, instance_id: int, intrinsics: Intrinsics
     return out, time.thread_time() - c0
 
 
-def _pickled_reader(reader: "FrameReader") -> bytes | None:
-    """The reader pickled once for the workers of a dataset pass; None for a reader that cannot be pickled (its
-    pass then reads on a thread of the calling process)."""
+def _picklable(reader: "FrameReader") -> bool:
+    """Whether the reader can travel to the workers of a dataset pass (the executor pickles task arguments); one
+    that cannot is read on a thread of the calling process instead."""
     import pickle
 
     try:
-        return pickle.dumps(reader, protocol=pickle.HIGHEST_PROTOCOL)
+        pickle.dumps(reader, protocol=pickle.HIGHEST_PROTOCOL)
     except Exception:
-        return None
-
-
-def _install_pickled_reader(token: int, blob: bytes, shm_dir: str | None) -> int:
-    import pickle
-
-    return _install_reader(token, pickle.loads(blob), shm_dir)
+        return False
+    return True
 
 
 def _install_reader(token: int, reader: "FrameReader", shm_dir: str | None = None) -> int:
@@ -530,9 +525,8 @@ class FrameDescriber:
             raise DescriberError("this FrameDescriber is closed; create a new one")
         ids = reader.frame_ids() if frame_ids is None else list(frame_ids)
         if self.workers > 1 and self.policy != "local":
-            blob = _pickled_reader(reader)
-            if blob is not None:
-                yield from self._pass_on_pool(reader, blob, ids, counter, read_ahead)
+            if _picklable(reader):
+                yield from self._pass_on_pool(reader, ids, counter, read_ahead)
                 return
         ahead = _ReadAhead(reader, ids, counter, read_ahead)
         try:
@@ -542,7 +536,7 @@ class FrameDescriber:
         finally:
             ahead.close()
 
-    def _pass_on_pool(self, reader: "FrameReader", blob: bytes, ids: Sequence[str],
+    def _pass_on_pool(self, reader: "FrameReader", ids: Sequence[str],
                       counter: "SkipCounter | None", read_ahead: int) -> Iterator[DescribedFrame]:
         # Whole frames to the workers: each reads its frame (decoding is half of a frame's work) and describes it;
         # the frame comes back through shared memory. Up to workers + read_ahead frames are in flight.
@@ -566,7 +560,7 @@ class FrameDescriber:
                 pending.append((fid, pool.submit(_pass_task, token, fid)))
 
         try:
-            for f in [pool.submit(_install_pickled_reader, token, blob, self.shm_dir) for _ in range(self.workers)]:
+            for f in [pool.submit(_install_reader, token, reader, self.shm_dir) for _ in range(self.workers)]:
                 f.result()
             for _ in range(self.workers + read_ahead):
                 submit_next()
