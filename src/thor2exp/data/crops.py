@@ -38,6 +38,7 @@ from ..config import build_params, to_plain
 from ..errors import ConfigError, CorruptInput, ObjectSkip, SkipCounter
 from ..hashing import file_manifest
 from ..models.crops import CropParams, make_crop, to_tensor
+from .stages import FrameUnits, iter_unit_frames, plain_values, resolved_dataset_config
 
 __all__ = ["SyntheticCropStage", "FrameCropStage", "crop_params", "CropDataset", "CropEvalDataset", "CropRecord",
            "CropDataModule", "CropEvalDataModule", "CROP_STAGE_VERSION"]
@@ -144,7 +145,7 @@ class SyntheticCropStage(_Lazy):
                                                              "excluded": excluded})
 
 
-class FrameCropStage(_Lazy):
+class FrameCropStage(FrameUnits, _Lazy):
     """Crops of every evaluated instance of a frame dataset (module docstring).
 
     dataset: the dataset config (plain mapping as ``conf/dataset/<name>.yaml``); crops: CropParams; strict:
@@ -153,56 +154,25 @@ class FrameCropStage(_Lazy):
     """
 
     name = "vit_crops_frames"
+    unit_label = "frame crop stage"
+    other_datasets = "the synthetic view library uses SyntheticCropStage"
     version = CROP_STAGE_VERSION
     strict_reasons = ("corrupt_input", "empty_mask", "unknown_class")
 
     def __init__(self, dataset: Mapping[str, Any], crops: CropParams, strict: bool = False,
                  frames_per_unit: int | None = 64):
-        from .stages import plain_values
-
-        if frames_per_unit is not None and (isinstance(frames_per_unit, bool) or not isinstance(frames_per_unit, int)
-                                            or frames_per_unit < 1):
-            raise ConfigError(f"frames_per_unit={frames_per_unit!r}: a positive integer or null")
         self.dataset = plain_values(dict(to_plain(dataset)))
-        self.crops, self.strict, self.frames_per_unit = crops, bool(strict), frames_per_unit
-
-    def reader(self):
-        if getattr(self, "_reader", None) is None:
-            from .frames import FrameReader, build_reader
-
-            r = build_reader({**self.dataset, "strict": self.strict})
-            if not isinstance(r, FrameReader):
-                raise ConfigError(f"dataset._target_={self.dataset.get('_target_')!r} is not a frame dataset; the "
-                                  f"synthetic view library uses SyntheticCropStage")
-            self._reader = r
-        return self._reader
-
-    def _units(self):
-        from .stages import frame_units
-
-        if getattr(self, "_units_cache", None) is None:
-            self._units_cache = frame_units(self.reader().frame_ids(), self.frames_per_unit)
-        return self._units_cache
+        self.crops, self.strict = crops, bool(strict)
+        self.frames_per_unit = self.check_frames_per_unit(frames_per_unit)
 
     def key_inputs(self) -> KeyInputs:
-        from .stages import resolved_dataset_config
-
         r = self.reader()
         config = {"dataset": resolved_dataset_config(self.dataset, r), "reader": type(r).__name__,
                   "classes": list(r.classes), "crops": self.crops}
-        per_unit = {u: r.frame_manifest(fids) for u, (_, fids) in self._units().items()}
-        return KeyInputs(config=config, shared_inputs=r.shared_manifest(), unit_inputs=per_unit)
-
-    def units(self) -> list[str]:
-        return list(self._units())
+        return KeyInputs(config=config, shared_inputs=r.shared_manifest(), unit_inputs=self.unit_manifests())
 
     def compute(self, unit: str) -> UnitResult:
-        from .stages import iter_unit_frames
-
-        try:
-            group, fids = self._units()[unit]
-        except KeyError:
-            raise ConfigError(f"frame crop stage: unknown unit {unit!r}") from None
+        group, fids = self.unit_frames(unit)
         reader = self.reader()
         classes = list(reader.classes)
         skips = SkipCounter()

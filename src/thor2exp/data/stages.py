@@ -35,7 +35,7 @@ from ..cache import KeyInputs, UnitResult
 from ..hashing import file_manifest
 
 __all__ = ["SyntheticDescriptorStage", "FrameDescriptorStage", "DESCRIPTOR_DTYPE", "frame_groups", "frame_units",
-           "iter_unit_frames",
+           "iter_unit_frames", "FrameUnits",
            "resolved_dataset_config", "excluded_objects", "strict_violations", "skip_examples"]
 
 #: dtype of the cached persistence images and colour embeddings.
@@ -61,7 +61,7 @@ def _load_palette(colornet: Any, colornet_dir: str | None):
 class _LazyStage:
     """Pickles without its lazily opened resources (reader, library, colour network)."""
 
-    _lazy_fields = ("_lib", "_palette", "_reader", "_group_cache")
+    _lazy_fields = ("_lib", "_palette", "_reader", "_units_cache")
 
     def __getstate__(self) -> dict[str, Any]:
         return {k: v for k, v in self.__dict__.items() if k not in self._lazy_fields}
@@ -323,7 +323,58 @@ def iter_unit_frames(reader: Any, fids: Sequence[str], skips: SkipCounter, exclu
         yield fid, frame, tags
 
 
-class FrameDescriptorStage(_LazyStage):
+class FrameUnits:
+    """What the frame-dataset stages (descriptors here, ViT crops in :mod:`thor2exp.data.crops`) share: the reader
+    built from ``self.dataset`` / ``self.strict``, its frames cut into units of ``self.frames_per_unit``
+    (:func:`frame_units`), the unit lookup and the per-unit input manifests of the cache key. A subclass sets
+    ``self.dataset``, ``self.strict``, ``self.frames_per_unit`` (checked by :meth:`check_frames_per_unit`),
+    ``unit_label`` (error messages) and ``other_datasets`` (the hint when the dataset is not a frame dataset);
+    ``_reader`` / ``_units_cache`` belong in its lazy (not pickled) fields."""
+
+    unit_label = "frame stage"
+    other_datasets = "synthetic view libraries use the synthetic stage"
+
+    @staticmethod
+    def check_frames_per_unit(frames_per_unit: Any) -> int | None:
+        if frames_per_unit is not None and (isinstance(frames_per_unit, bool) or not isinstance(frames_per_unit, int)
+                                            or frames_per_unit < 1):
+            raise ConfigError(f"frames_per_unit={frames_per_unit!r}: must be a positive integer or null (one unit "
+                              f"per video / sequence)")
+        return frames_per_unit
+
+    def reader(self):
+        if getattr(self, "_reader", None) is None:
+            from .frames import FrameReader, build_reader  # the readers' factory: dataset config -> reader
+
+            reader = build_reader({**self.dataset, "strict": self.strict})
+            if not isinstance(reader, FrameReader):
+                raise ConfigError(f"dataset._target_={self.dataset.get('_target_')!r} is not a frame dataset "
+                                  f"(UW-IS / scenes / OCID / YCB real); {self.other_datasets}")
+            self._reader = reader
+        return self._reader
+
+    def _units(self) -> dict[str, tuple[str, list[str]]]:
+        if getattr(self, "_units_cache", None) is None:
+            self._units_cache = frame_units(self.reader().frame_ids(), self.frames_per_unit)
+        return self._units_cache
+
+    def units(self) -> list[str]:
+        return list(self._units())
+
+    def unit_frames(self, unit: str) -> tuple[str, list[str]]:
+        """(video / sequence, frame ids) of ``unit``."""
+        try:
+            return self._units()[unit]
+        except KeyError:
+            raise ConfigError(f"{self.unit_label}: unknown unit {unit!r}") from None
+
+    def unit_manifests(self) -> dict[str, Any]:
+        """Each unit's input files (:meth:`FrameReader.frame_manifest`), for ``KeyInputs.unit_inputs``."""
+        r = self.reader()
+        return {u: r.frame_manifest(fids) for u, (_, fids) in self._units().items()}
+
+
+class FrameDescriptorStage(FrameUnits, _LazyStage):
     """Test-time descriptors of every evaluated object of a frame dataset (spec §6.2-§6.4).
 
     Parameters
@@ -344,37 +395,17 @@ class FrameDescriptorStage(_LazyStage):
     """
 
     name = "frames"
+    unit_label = "frames stage"
     version = 100 + DESCRIBE_VERSION  # the stage's own format (1) and the describe code's version
 
     def __init__(self, dataset: Mapping[str, Any], describe: Any, colornet: Any = None,
                  colornet_dir: str | Path | None = None, strict: bool = False, frames_per_unit: int | None = 64):
-        if frames_per_unit is not None and (isinstance(frames_per_unit, bool) or not isinstance(frames_per_unit, int)
-                                            or frames_per_unit < 1):
-            raise ConfigError(f"frames_per_unit={frames_per_unit!r}: must be a positive integer or null (one unit "
-                              f"per video / sequence)")
-        self.frames_per_unit = frames_per_unit
+        self.frames_per_unit = self.check_frames_per_unit(frames_per_unit)
         self.dataset = plain_values(dict(dataset))
         self.describe = describe
         self.colornet = colornet
         self.colornet_dir = None if colornet_dir is None else str(colornet_dir)
         self.strict = bool(strict)
-
-    def reader(self):
-        if getattr(self, "_reader", None) is None:
-            from .frames import FrameReader, build_reader  # the readers' factory: dataset config -> reader
-
-            reader = build_reader({**self.dataset, "strict": self.strict})
-            if not isinstance(reader, FrameReader):
-                raise ConfigError(f"dataset._target_={self.dataset.get('_target_')!r} is not a frame dataset "
-                                  f"(UW-IS / scenes / OCID / YCB real); synthetic view libraries use the "
-                                  f"synthetic stage")
-            self._reader = reader
-        return self._reader
-
-    def _units(self) -> dict[str, tuple[str, list[str]]]:
-        if getattr(self, "_group_cache", None) is None:
-            self._group_cache = frame_units(self.reader().frame_ids(), self.frames_per_unit)
-        return self._group_cache
 
     #: skip reasons that a strict reader / computation raises for (a reused entry holding them fails under strict)
     strict_reasons = ("corrupt_input", "empty_mask", "unknown_class")
@@ -386,20 +417,13 @@ class FrameDescriptorStage(_LazyStage):
         r = self.reader()
         config = {"dataset": resolved_dataset_config(self.dataset, r), "reader": type(r).__name__,
                   "classes": list(r.classes), "describe": self.describe, "dtype": np.dtype(DESCRIPTOR_DTYPE).name}
-        per_unit = {u: r.frame_manifest(fids) for u, (_, fids) in self._units().items()}
         return KeyInputs(config=config, upstream=_colornet_key(self.colornet), shared_inputs=r.shared_manifest(),
-                         unit_inputs=per_unit)
-
-    def units(self) -> list[str]:
-        return list(self._units())
+                         unit_inputs=self.unit_manifests())
 
     def compute(self, unit: str) -> UnitResult:
         from ..describe import describe_frame
 
-        try:
-            group, fids = self._units()[unit]
-        except KeyError:
-            raise ConfigError(f"frames stage: unknown unit {unit!r}") from None
+        group, fids = self.unit_frames(unit)
         reader = self.reader()
         classes = list(reader.classes)
         palette = self._get_palette()
