@@ -19,7 +19,7 @@ import numpy as np
 from .config import to_plain
 from .errors import ConfigError, require_keys
 from .interrupt import Interrupted
-from .runinfo import atomic_write_text, write_run_info
+from .runinfo import atomic_write_bytes, atomic_write_text, write_run_info
 
 __all__ = ["run_recognize", "annotate"]
 
@@ -57,13 +57,10 @@ def annotate(rgb: np.ndarray, labels: np.ndarray, recs: list[Any], truth: Mappin
 def _write_png(path: Path, rgb: np.ndarray) -> None:
     import cv2
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(path)                 # atomic: an interrupted write leaves no half image
+    atomic_write_bytes(path, buf.tobytes())  # an interrupted write leaves no half image
 
 
 def tally_predictions(path: Path) -> tuple[dict[str, int], dict[str, int]]:
