@@ -23,7 +23,7 @@
   procedural objects (every occlusion level and category, both environments) and 72 frames of the real scanned
   meshes of ``../shared/assets/meshes`` (skipped when absent); ``--quick``: 6 frames of each. Through the public
   API, per frame: reading (``UWISReader.load``; also with one decoding thread, and with every PNG decoded by
-  OpenCV as before libspng), describing the evaluated instances in one process (``describe_frame``), on a pool of
+  OpenCV, as before the fast PNG path of ``thor2exp.data.pngdecode``), describing the evaluated instances in one process (``describe_frame``), on a pool of
   2 (``FrameDescriber(workers=2, policy="pool")``) and with the default measured policy (``policy="auto"``), and
   the pipelined dataset pass (``FrameDescriber.describe_reader``) as wall time per frame: with 2 workers (whole
   frames read and described in the workers), with ``policy="local"`` and with ``workers=1`` (a thread reads ahead
@@ -292,14 +292,14 @@ def realistic_frame_rows(quick: bool, palette) -> list[dict]:
         med, p95 = _stats(wall)
         rows.append(result(f"{tag}: read, one thread (decode_threads=1)", med, "ms", p95_ms=round(p95, 2),
                            cpu_ms=round(float(np.median(cpu)), 2), load_1min=_load()))
-        spng = imageio._pyspng
-        imageio._pyspng = None  # the colour PNG by OpenCV too, as before libspng
+        fast_png = imageio._fast_png
+        imageio._fast_png = lambda path: None  # every PNG by OpenCV, as before the fast PNG path
         try:
             wall, cpu = _per_frame(lambda f: reader.load(f.frame_id), frames, passes)
         finally:
-            imageio._pyspng = spng
+            imageio._fast_png = fast_png
         med, p95 = _stats(wall)
-        rows.append(result(f"{tag}: read, every PNG by OpenCV (no libspng; for comparison)", med, "ms",
+        rows.append(result(f"{tag}: read, every PNG by OpenCV (no fast PNG path; for comparison)", med, "ms",
                            p95_ms=round(p95, 2), cpu_ms=round(float(np.median(cpu)), 2), load_1min=_load()))
 
         def one(f):

@@ -209,8 +209,8 @@ def test_read_yaml_libyaml_equals_pure_python(tmp_path):
 
 
 def test_read_rgb_libspng_path_equals_opencv(tmp_path):
-    """Plain 8-bit RGB PNGs go through libspng (pyspng), everything else through OpenCV; the pixels equal
-    OpenCV's in every case, and a corrupt colour PNG is still a FrameDecodeError naming the file."""
+    """Plain 8-bit RGB PNGs go through the fast path (libdeflate + libspng), everything else through OpenCV; the
+    pixels equal OpenCV's in every case, and a corrupt colour PNG is still a FrameDecodeError naming the file."""
     from PIL import Image
 
     from thor2exp.data import imageio
@@ -233,7 +233,7 @@ def test_read_rgb_libspng_path_equals_opencv(tmp_path):
     cases[tmp_path / "pal.png"] = False
     cv2.imwrite(str(tmp_path / "rgb16.png"), rgb.astype(np.uint16) * 257)
     for p, fast in cases.items():
-        assert (imageio._fast_rgb(p) is not None) == fast, p.name
+        assert (imageio._fast_png(p) is not None) == fast, p.name
         raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         want = cv2.cvtColor(raw, cv2.COLOR_BGRA2RGB if raw.shape[2] == 4 else cv2.COLOR_BGR2RGB)
         got = read_rgb(p)

@@ -1,10 +1,11 @@
 """Decoding of the image, YAML and JSON files of the datasets, with typed errors naming the file.
 
-Images are decoded with ``cv2.imread(path, cv2.IMREAD_UNCHANGED)``, which keeps the bit depth (uint16 depth
-and OCID labels) and returns colour images in B, G, R order; :func:`read_rgb` converts to R, G, B. A PNG that is
-a standard RGB PNG on disk (UW-IS, our renders and scenes, OCID: written by OpenCV from BGR arrays, hence standard
-RGB PNGs) is therefore returned with its true colours. ``swap_rb=True`` is for files whose red and blue channels
-were swapped when they were written.
+Images are decoded as ``cv2.imread(path, cv2.IMREAD_UNCHANGED)`` decodes them, which keeps the bit depth (uint16
+depth and OCID labels) and returns colour images in B, G, R order; :func:`read_rgb` converts to R, G, B. The common
+PNGs (8-bit RGB, 8/16-bit grey) take a faster decoder with the same pixels (:mod:`.pngdecode`), every other file
+OpenCV. A PNG that is a standard RGB PNG on disk (UW-IS, our renders and scenes, OCID: written by OpenCV from BGR
+arrays, hence standard RGB PNGs) is therefore returned with its true colours. ``swap_rb=True`` is for files whose
+red and blue channels were swapped when they were written.
 
 Every function raises ``error(path, problem)``; readers pass :class:`~thor2exp.data.frames.FrameDecodeError`
 for per-frame files (counted when lenient) and :class:`~thor2exp.errors.DatasetError` for root files.
@@ -22,6 +23,7 @@ import yaml
 
 from ..errors import DatasetError
 from .frames import FrameDecodeError
+from .pngdecode import decode_png
 
 __all__ = ["read_image", "read_rgb", "read_depth_m", "depth_to_m", "read_label_image", "read_mask", "read_yaml",
            "read_json", "label_ids"]
@@ -49,54 +51,26 @@ def read_image(path: Path, error: type[DatasetError] = FrameDecodeError) -> np.n
     return img
 
 
-try:  # libspng: the same pixels as OpenCV's libpng for the PNGs it is used on, ~30 % less CPU on a colour frame
-    import pyspng as _pyspng
-except ImportError:  # pragma: no cover (pyspng is a dependency; without it OpenCV decodes every PNG)
-    _pyspng = None
-
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-def _plain_rgb8_png(data: bytes) -> bool:
-    """Whether ``data`` is a PNG that OpenCV's ``IMREAD_UNCHANGED`` decodes to plain 8-bit 3-channel pixels: an
-    8-bit truecolour (colour type 2), non-interlaced image without a ``tRNS`` chunk (which would add an alpha
-    channel). Only the chunk headers before the first ``IDAT`` are read."""
-    if len(data) < 33 or not data.startswith(_PNG_SIGNATURE) or data[12:16] != b"IHDR":
-        return False
-    bit_depth, colour_type, interlace = data[24], data[25], data[28]
-    if bit_depth != 8 or colour_type != 2 or interlace != 0:
-        return False
-    pos = 8
-    while pos + 8 <= len(data):
-        n = int.from_bytes(data[pos:pos + 4], "big")
-        kind = data[pos + 4:pos + 8]
-        if kind == b"IDAT":
-            return True
-        if kind == b"tRNS":
-            return False
-        pos += 12 + n
-    return False
-
-
-def _fast_rgb(path: Path) -> np.ndarray | None:
-    """(H, W, 3) uint8 R, G, B of a plain 8-bit RGB PNG decoded by libspng (``pyspng``), or None: not such a
-    file, pyspng absent, or libspng refused it (OpenCV then decodes it and reports any corruption)."""
-    if _pyspng is None or path.suffix.lower() != ".png":
+def _fast_png(path: Path) -> np.ndarray | None:
+    """:func:`~thor2exp.data.pngdecode.decode_png` of a ``.png`` file (8-bit RGB in R, G, B order, 8/16-bit grey;
+    libdeflate + libspng outside the GIL), or None: another kind of file, unreadable, or a PNG it leaves to OpenCV."""
+    if path.suffix.lower() != ".png":
         return None
     try:
-        with open(path, "rb") as f:
-            data = f.read()
+        data = path.read_bytes()
     except OSError:
         return None
-    if not _plain_rgb8_png(data):
-        return None
-    try:
-        img = _pyspng.load(data, format="RGB")
-    except Exception:  # corrupt or unusual: left to OpenCV (same error messages as before)
-        return None
-    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-        return None
-    return img
+    return decode_png(data)
+
+
+def _decode(path: Path, error: type[DatasetError]) -> tuple[np.ndarray, bool]:
+    """(pixels, colour in R, G, B order) of an image file: the fast PNG path where it applies, else OpenCV's
+    ``imread(IMREAD_UNCHANGED)`` (B, G, R), which also reports missing and corrupt files."""
+    path = Path(path)
+    fast = _fast_png(path)
+    if fast is not None:
+        return fast, True
+    return read_image(path, error), False
 
 
 def read_rgb(path: Path, *, swap_rb: bool = False, shape: tuple[int, int] | None = None,
@@ -104,25 +78,24 @@ def read_rgb(path: Path, *, swap_rb: bool = False, shape: tuple[int, int] | None
     """8-bit colour image -> (H, W, 3) uint8 in R, G, B order.
 
     A 4-channel (BGRA) file loses its alpha channel. ``shape`` = expected (H, W), checked when given.
-    Plain 8-bit RGB PNGs (the colour images of UW-IS and of our scenes) are decoded by libspng (``pyspng``), the
-    same pixels as OpenCV's decoder with ~30 % less CPU; every other file, and any file libspng refuses, by OpenCV.
+    Plain 8-bit RGB PNGs (the colour images of UW-IS, OCID and our scenes) are decoded by libdeflate + libspng
+    (:mod:`thor2exp.data.pngdecode`: the same pixels as OpenCV, ~30 % less CPU, outside the GIL); every other file,
+    and any file that path refuses, by OpenCV.
     """
     path = Path(path)
-    fast = _fast_rgb(path)
-    if fast is not None:
-        rgb = np.ascontiguousarray(fast[:, :, ::-1]) if swap_rb else fast
-        _check_shape(path, rgb.shape[:2], shape, error)
-        return rgb
-    img = read_image(path, error)
+    img, rgb_order = _decode(path, error)
     if img.dtype != np.uint8:
         raise error(path, f"colour image has dtype {img.dtype}; expected 8-bit (uint8) RGB")
     if img.ndim != 3 or img.shape[2] not in (3, 4):
         raise error(path, f"colour image has shape {img.shape}; expected (H, W, 3) 8-bit RGB")
-    if img.shape[2] == 4:
-        code = cv2.COLOR_BGRA2BGR if swap_rb else cv2.COLOR_BGRA2RGB
+    if rgb_order:  # the fast path gives R, G, B (3 channels only)
+        rgb = np.ascontiguousarray(img[:, :, ::-1]) if swap_rb else img
     else:
-        code = None if swap_rb else cv2.COLOR_BGR2RGB  # cv2 gives B, G, R
-    rgb = np.ascontiguousarray(img) if code is None else cv2.cvtColor(img, code)
+        if img.shape[2] == 4:
+            code = cv2.COLOR_BGRA2BGR if swap_rb else cv2.COLOR_BGRA2RGB
+        else:
+            code = None if swap_rb else cv2.COLOR_BGR2RGB  # cv2 gives B, G, R
+        rgb = np.ascontiguousarray(img) if code is None else cv2.cvtColor(img, code)
     _check_shape(path, rgb.shape[:2], shape, error)
     return rgb
 
@@ -130,7 +103,7 @@ def read_rgb(path: Path, *, swap_rb: bool = False, shape: tuple[int, int] | None
 def read_depth_m(path: Path, *, units_per_m: float, shape: tuple[int, int] | None = None,
                  error: type[DatasetError] = FrameDecodeError) -> np.ndarray:
     """uint16 depth PNG (``units_per_m`` units per metre, 0 = invalid) -> (H, W) float32 metres (0 stays 0)."""
-    img = read_image(path, error)
+    img, _ = _decode(path, error)
     if img.dtype != np.uint16 or img.ndim != 2:
         raise error(path, f"depth image has dtype {img.dtype} and shape {img.shape}; expected a single-channel "
                           f"uint16 PNG ({units_per_m:g} units per metre, 0 = invalid)")
@@ -159,7 +132,7 @@ def read_label_image(path: Path, *, dtypes: tuple[type, ...] = (np.uint8,), shap
                      error: type[DatasetError] = FrameDecodeError, as_int32: bool = True) -> np.ndarray:
     """Single-channel label PNG of one of ``dtypes`` -> (H, W) int32 (values unchanged; ``as_int32=False``: the
     file's own dtype, for callers that convert later)."""
-    img = read_image(path, error)
+    img, _ = _decode(path, error)
     if img.ndim != 2 or img.dtype not in tuple(np.dtype(d) for d in dtypes):
         want = " or ".join(np.dtype(d).name for d in dtypes)
         raise error(path, f"label image has dtype {img.dtype} and shape {img.shape}; expected a single-channel "
@@ -171,7 +144,7 @@ def read_label_image(path: Path, *, dtypes: tuple[type, ...] = (np.uint8,), shap
 def read_mask(path: Path, *, shape: tuple[int, int] | None = None,
               error: type[DatasetError] = FrameDecodeError) -> np.ndarray:
     """Single-channel 8-bit or 16-bit mask PNG -> (H, W) bool (non-zero = object)."""
-    img = read_image(path, error)
+    img, _ = _decode(path, error)
     if img.ndim == 3 and img.shape[2] in (3, 4) and np.array_equal(img[:, :, 0], img[:, :, 1]) \
             and np.array_equal(img[:, :, 0], img[:, :, 2]):
         img = img[:, :, 0]  # grey saved as 3 equal channels
