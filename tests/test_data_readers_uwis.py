@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fabricate import corrupt, make_uwis_tree, small_intrinsics, write_u16_png, write_u8_png
 from thor2exp.camera import Intrinsics
@@ -308,3 +310,85 @@ def test_errors_keep_the_serial_order_with_threads(tmp_path, threads):
     with pytest.raises(FrameDecodeError, match="000001_rgb.png"):
         r.load("41/000001")
     assert [f.frame_id for f in r] == ["41/000000"]
+
+
+# -- the poses.yaml fast path ------------------------------------------------------------------------------------
+
+def _label_class(doc):
+    return {k: {f: v[f] for f in ("label", "class") if f in v} for k, v in doc.items()}
+
+
+_NAMES = st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True)
+_FIELD_NAMES = st.from_regex(r"[a-z][a-z_]{0,6}", fullmatch=True).filter(lambda k: k not in ("label", "class"))
+_FIELDS = st.dictionaries(_FIELD_NAMES,
+                          st.one_of(st.floats(allow_nan=False, width=32), st.integers(), st.text(max_size=6),
+                                    st.lists(st.lists(st.floats(-2, 2, width=32), min_size=4, max_size=4), max_size=4),
+                                    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2)),
+                          max_size=4)
+
+
+@settings(max_examples=150, deadline=None)
+@given(entries=st.dictionaries(_NAMES, st.tuples(st.integers(0, 300), st.one_of(st.none(), _NAMES), _FIELDS),
+                               min_size=1, max_size=6),
+       flow=st.sampled_from([None, False]), cut=st.integers(0, 400),
+       junk=st.sampled_from(["", " ", "x", ":", "- ", "  ", "\n", "  label: 7\n", "#", "'", "{", "0", "yes",
+                             "\n  - [1]\n", "\n    9\n"]))
+def test_fast_poses_equals_yaml_where_it_answers(entries, flow, cut, junk):
+    """Where the fast path answers it gives yaml.safe_load's label / class fields; random edits either keep the
+    equality or make it give up (None)."""
+    import yaml
+
+    from thor2exp.data.uwis import fast_poses
+
+    doc = {}
+    for name, (label, cls, fields) in entries.items():
+        e = {"label": label, **({"class": cls} if cls is not None else {}), **fields}
+        doc[name] = dict(sorted(e.items(), key=lambda kv: str(kv[0])))  # label / class anywhere among the fields
+    text = yaml.safe_dump(doc, sort_keys=False, default_flow_style=flow, width=200)
+    got = fast_poses(text)
+    assert got is None or got == _label_class(yaml.safe_load(text))
+    edited = text[:cut] + junk + text[cut:]
+    got = fast_poses(edited)
+    try:
+        want = yaml.safe_load(edited)
+    except yaml.YAMLError:
+        return  # malformed YAML in a field the fast path does not read is not reported by it (documented)
+    if got is not None:
+        assert isinstance(want, dict) and all(isinstance(v, dict) for v in want.values())
+        assert got == _label_class(want)
+
+
+def test_fast_poses_takes_the_files_our_writer_makes(tmp_path):
+    from thor2exp.data.uwis import fast_poses
+    from thor2exp.render.uwis_writer import write_uwis_frame
+
+    rng = np.random.default_rng(3)
+    poses = {name: {"label": k, "class": name.split("_")[0], "visible_fraction": 0.5, "occlusion": "low",
+                    "camera_from_object": rng.normal(size=(4, 4)).round(9).tolist()}
+             for k, name in enumerate(("mug", "mug_2", "ball_orange", "cereal_box"), start=1)}
+    img = np.zeros((4, 5), np.uint8)
+    write_uwis_frame(tmp_path, "000000", np.zeros((4, 5, 3), np.uint8), img.astype(np.uint16), img, poses)
+    text = (tmp_path / "000000_poses.yaml").read_text()
+    assert fast_poses(text) == {n: {"label": p["label"], "class": p["class"]} for n, p in poses.items()}
+
+
+def test_fast_poses_gives_up_on_what_yaml_reads_differently():
+    from thor2exp.data.uwis import fast_poses
+
+    assert fast_poses("mug:\n  label: 1\n  class: mug\nbowl:\n  label: 2\n") == {
+        "mug": {"label": 1, "class": "mug"}, "bowl": {"label": 2}}
+    for text in ("mug:\n  label: 1  # one\n",          # comment
+                 "mug: {label: 1}\n",                    # flow mapping
+                 "'mug':\n  label: 1\n",                 # quoted name
+                 "yes:\n  label: 1\n",                   # a name YAML reads as True
+                 "mug:\n  label: 1\n  class: null\n",    # class None
+                 "mug:\n  label: 012\n",                 # YAML 1.1 octal
+                 "mug:\n  label: +1\n",
+                 "mug:\n  label: 1\n    2\n",            # a multi-line label: '1 2'
+                 "mug:\n  label: 1\n  - 3\n",            # a sequence item after a scalar
+                 "mug:\n  label: 1\nmug:\n  label: 2\n", # duplicate name
+                 "mug:\n  label: 1\n  label: 2\n",       # duplicate field
+                 "mug:\n  pose: [1]\n",                  # no label
+                 "mug:\n    label: 1\n  class: mug\n",   # fields at two indentations
+                 "  label: 1\n", "", "---\nmug:\n  label: 1\n", "mug:\n\tlabel: 1\n"):
+        assert fast_poses(text) is None, text

@@ -95,6 +95,76 @@ def select_videos(environments: Sequence[str] | None = None, lights: Sequence[in
             and (occ is None or c.occlusion in occ) and (cats is None or c.category in cats)]
 
 
+_POSE_NAME = re.compile(r"([A-Za-z_][A-Za-z0-9_.\-]*):[ ]*")
+_POSE_FIELD = re.compile(r"( +)([A-Za-z_][A-Za-z0-9_]*):(.*)")
+_POSE_LABEL = re.compile(r" +(0|[1-9][0-9]*)[ ]*")
+_POSE_CLASS = re.compile(r" +([A-Za-z_][A-Za-z0-9_.\-]*)[ ]*")
+#: plain words that YAML 1.1 (PyYAML) resolves to booleans or null rather than strings
+_YAML_WORDS = frozenset("y Y yes Yes YES n N no No NO true True TRUE false False FALSE on On ON off Off OFF "
+                        "null Null NULL".split())
+
+
+def fast_poses(text: str) -> dict[str, dict[str, Any]] | None:
+    """The ``label`` and ``class`` fields of a ``poses.yaml`` in its usual block layout, without a YAML parser; None
+    for anything else (the caller then uses ``yaml.safe_load``).
+
+    Handled: top-level ``name:`` lines (plain names), each followed by its fields at one indentation, with
+    ``label: <decimal>`` and ``class: <plain name>`` read and every other field (numbers, ``- [...]`` rows, deeper
+    blocks) skipped. Anything that YAML could read differently — comments, quotes, tabs, flow mappings, anchors,
+    directives, duplicate names or fields, names or classes that YAML resolves to booleans / null, labels with a
+    sign or a leading zero, lines at an unexpected indentation, an entry without a label — gives None. Where it
+    returns a mapping, it equals ``{name: {k: v for k, v in entry.items() if k in ("label", "class")}}`` of
+    ``yaml.safe_load`` (``tests/test_data_readers_uwis.py`` checks both on generated and mutated files); ~15x
+    faster (0.1 vs 1.6 ms on a 6-object file of our scenes). The skipped fields are not parsed, so a malformed
+    value there (which ``yaml.safe_load`` would reject) is not reported: the reader never uses those fields.
+    """
+    if any(c in text for c in "#'\"&*!\t\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"):
+        return None
+    out: dict[str, dict[str, Any]] = {}
+    entry: dict[str, Any] | None = None
+    indent = 0
+    last = ""           # the entry's latest field, and whether it opened a block (nothing after the colon)
+    block = False
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        if line[0] != " ":
+            m = _POSE_NAME.fullmatch(line)
+            if m is None or m.group(1) in _YAML_WORDS or m.group(1) in out:
+                return None
+            if entry is not None and "label" not in entry:
+                return None
+            entry, indent, last, block = {}, 0, "", False
+            out[m.group(1)] = entry
+            continue
+        if entry is None:
+            return None
+        lead = len(line) - len(line.lstrip(" "))
+        if indent == 0:
+            indent = lead
+        if lead > indent or lead == indent and (line[lead:lead + 2] == "- " or line[lead:] == "-"):
+            if last in ("label", "class") or not last or lead == indent and not block:
+                return None    # a continuation of label / class, or a sequence item where none can be
+            continue           # a deeper line or a "- ..." row of another field: skipped
+        if lead < indent:
+            return None
+        m = _POSE_FIELD.fullmatch(line)
+        if m is None:
+            return None
+        last, value = m.group(2), m.group(3)
+        block = not value.strip()
+        if last in ("label", "class"):
+            if last in entry:
+                return None
+            v = (_POSE_LABEL if last == "label" else _POSE_CLASS).fullmatch(value)
+            if v is None or last == "class" and v.group(1) in _YAML_WORDS:
+                return None
+            entry[last] = int(v.group(1)) if last == "label" else v.group(1)
+    if not out or entry is None or "label" not in entry:
+        return None
+    return out
+
+
 class _Job:
     """``fn(*args, **kwargs)`` on a fresh daemon thread; :meth:`result` joins it and returns or re-raises.
 
@@ -147,8 +217,8 @@ class UWISReader(FrameReader):
         Raise on corrupt frames, empty masks and unknown classes instead of counting them.
     decode_threads:
         2 (default): :meth:`load` decodes the colour PNG on a second thread while the calling thread decodes depth,
-        labels and poses (OpenCV releases the GIL; the frame is the same). 1: everything in the calling thread
-        (when the reading already runs beside other work on every core).
+        labels and poses (the PNG decoders release the GIL; the frame is the same). 1: everything in the calling
+        thread (when the reading already runs beside other work on every core).
 
     Folders under ``root`` that are not ids of the table (other videos, ``temp``, ...) are not read; they are
     listed in :attr:`unlisted`.
@@ -311,7 +381,12 @@ class UWISReader(FrameReader):
         The class name is the entry's ``class`` value when present (our generated scenes: duplicates of an object
         are keyed ``mug_2``, ``mug_3`` with ``class: mug``), else the object name itself (real UW-IS).
         """
-        poses = read_yaml(path, error=FrameDecodeError)
+        try:
+            poses: Any = fast_poses(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError):
+            poses = None  # read_yaml below names the problem
+        if poses is None:
+            poses = read_yaml(path, error=FrameDecodeError)
         if poses is None:
             return {}
         if not isinstance(poses, dict):
@@ -346,25 +421,49 @@ class UWISReader(FrameReader):
                 n += 1
         return n
 
+    def _decode_two_threads(self, frame_id: str, shape: tuple[int, int]
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, set[int], dict[int, str]]:
+        """(rgb, depth_m, labels int32, label ids present, poses) decoded on two threads (the decoders release the
+        GIL): the labels first here, then the colour image and the labels' ids on a helper thread while this one
+        widens the labels and decodes depth and poses (~9 ms each on a 1280 x 720 frame). Errors are raised in the
+        serial order: rgb, depth, labels, poses."""
+        rgb_p, depth_p, labels_p, poses_p = self._files[frame_id]
+        labels8: np.ndarray | None = None
+        labels_error: DatasetError | None = None
+        try:
+            labels8 = read_label_image(labels_p, dtypes=(np.uint8,), shape=shape, as_int32=False)
+        except DatasetError as e:
+            labels_error = e
+
+        def colour() -> tuple[np.ndarray, set[int] | None]:
+            rgb = read_rgb(rgb_p, shape=shape)
+            return rgb, None if labels8 is None else set(label_ids(labels8))
+
+        job = _Job(colour)
+        labels = None if labels8 is None else labels8.astype(np.int32)
+        try:
+            depth = read_depth_m(depth_p, units_per_m=self.depth_units_per_m, shape=shape)
+        except DatasetError:
+            job.result()  # a corrupt colour image is reported first, as when read in order
+            raise
+        rgb, present = job.result()
+        if labels_error is not None:
+            raise labels_error
+        assert labels is not None and present is not None
+        return rgb, depth, labels, present, self._read_poses(poses_p)
+
     def _load(self, frame_id: str) -> Frame:
         rgb_p, depth_p, labels_p, poses_p = self._files[frame_id]
         shape = (self.intrinsics.height, self.intrinsics.width)
-        # The colour PNG (the costliest decode) on a helper thread while this one decodes depth, labels and poses:
-        # OpenCV releases the GIL while it decodes. Errors are raised in the serial order (colour first).
-        rgb_job = _Job(read_rgb, rgb_p, shape=shape) if self.decode_threads > 1 else None
-        try:
-            rgb = read_rgb(rgb_p, shape=shape) if rgb_job is None else None
+        if self.decode_threads > 1:
+            rgb, depth, labels, present, names = self._decode_two_threads(frame_id, shape)
+        else:
+            rgb = read_rgb(rgb_p, shape=shape)
             depth = read_depth_m(depth_p, units_per_m=self.depth_units_per_m, shape=shape)
             labels8 = read_label_image(labels_p, dtypes=(np.uint8,), shape=shape, as_int32=False)
             names = self._read_poses(poses_p)
-        except DatasetError:
-            if rgb_job is not None:
-                rgb_job.result()  # a corrupt colour image is reported first, as when read in order
-            raise
-        if rgb_job is not None:
-            rgb = rgb_job.result()
-        present = set(label_ids(labels8))
-        labels = labels8.astype(np.int32)
+            present = set(label_ids(labels8))
+            labels = labels8.astype(np.int32)
         cond = self._conditions[frame_id]
         instances: dict[int, str] = {}
         ignored: dict[int, str] = {}
