@@ -1,8 +1,11 @@
-"""Literal copy of the flow rule's curvature statistic before its speed work (the reference of the bit-identity test
-in test_geometry_facts.py). Only the arithmetic that feeds the output is kept, in its original order; do not
-"improve" it."""
+"""References of the flow rule for test_geometry_facts.py: a literal copy of its curvature statistic before the
+speed work (two-pass ball sums) and of the line gradients, and THOR's curvature written point by point as the spec
+describes it (ball query, ``np.cov``, ``np.linalg.eig``). Only the arithmetic that feeds the output is kept, in its
+original order; do not "improve" it."""
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 
@@ -38,6 +41,22 @@ def face_curvature_reference(pts: np.ndarray, radius: float, compat: bool) -> np
     total = ev.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(total != 0, third / np.where(total != 0, total, 1.0), 0.0)
+
+
+def face_curvature_thor(pts: np.ndarray, radius: float) -> np.ndarray:
+    """THOR's ``getCurvatureKDTreeFaceWGrad`` curvature, one point at a time (spec §6.4 step 21)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(pts)
+    out = np.zeros(len(pts))
+    for k, p in enumerate(pts):
+        ball = pts[tree.query_ball_point(p, radius)]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a one-point ball: np.cov divides by zero -> NaN -> 0
+            cov = np.nan_to_num(np.cov(ball.T))
+        ev = np.linalg.eig(cov)[0].real
+        out[k] = ev[2] / ev.sum() if ev.sum() != 0 else 0.0
+    return out
 
 
 def line_gradients_reference(pts: np.ndarray, keys: np.ndarray, curv: np.ndarray, u_axis: int, w_axis: int

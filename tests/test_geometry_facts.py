@@ -103,25 +103,30 @@ def test_normals_match_open3d(rng):
     plane = np.c_[rng.uniform(-1, 1, (500, 2)), np.zeros(500)] @ np.array([[1, 0, 0.3], [0, 1, 0.2], [0, 0, 1]]).T
     rows = np.vstack([patch, plane + [0, 0, 2.0], [[0, 0, -4.1], [0, 0, -4.0]]])
     cam = rows[-1]
-    mine = estimate_normals(rows, 30, cam)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rows))
     pc.estimate_normals()
     pc.orient_normals_towards_camera_location(cam)
     ref = np.asarray(pc.normals)
-    cos = np.abs(np.sum(mine * ref, axis=1))
-    assert np.all(cos > 1 - 1e-9)
-    # orientation: same sign wherever the normal is not perpendicular to the camera direction
-    facing = np.abs(np.sum(ref * (cam - rows), axis=1)) > 1e-6
-    assert np.all(np.sum(mine * ref, axis=1)[facing] > 0)
+    # the vectorised PCA (scipy KNN, and Open3D's KNN with a stride) and Open3D's own routine (the default)
+    for mine in (estimate_normals(rows, 30, cam, "scipy"), estimate_normals(rows, 30, cam, "open3d", stride=2),
+                 estimate_normals(rows, 30, cam)):
+        sub = ref[:: 2 if len(mine) < len(ref) else 1]
+        cos = np.abs(np.sum(mine * sub, axis=1))
+        assert np.all(cos > 1 - 1e-9)
+        # orientation: same sign wherever the normal is not perpendicular to the camera direction
+        facing = np.abs(np.sum(sub * (cam - rows[:: 2 if len(mine) < len(ref) else 1]), axis=1)) > 1e-6
+        assert np.all(np.sum(mine * sub, axis=1)[facing] > 0)
+    assert np.array_equal(face_labels(estimate_normals(rows, 30, cam, "scipy")), face_labels(ref))
 
 
 def test_normals_degenerate_neighbourhoods():
     line = np.c_[np.linspace(0, 1, 40), np.zeros(40), np.zeros(40)]
-    n = estimate_normals(line, 30)
-    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0)
-    np.testing.assert_allclose(n[:, 0], 0.0, atol=1e-9)  # any direction perpendicular to the line
     same = np.zeros((10, 3))
-    np.testing.assert_allclose(estimate_normals(same, 30), np.tile([0, 0, 1.0], (10, 1)))
+    for backend in ("open3d", "scipy"):
+        n = estimate_normals(line, 30, backend=backend)
+        np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0)
+        np.testing.assert_allclose(n[:, 0], 0.0, atol=1e-9)  # any direction perpendicular to the line
+        np.testing.assert_allclose(estimate_normals(same, 30, backend=backend), np.tile([0, 0, 1.0], (10, 1)))
 
 
 def _flat_box(extent, cam2, cam1, step=0.02):
@@ -334,10 +339,12 @@ def test_lazy_face_labels_give_the_same_decision(rng):
         FactsParams(face_labels="sometimes")
 
 
-def test_face_curvature_equals_the_reference_bit_for_bit(rng):
-    """The flow rule's curvature (one sort of the pair keys instead of a lexsort of both directions) gives the
-    same values bit for bit as the original code, on curved / noisy / grid-like faces, in any point order."""
-    from facts_reference import face_curvature_reference
+def test_face_curvature_equals_the_two_pass_sums_and_thor(rng):
+    """The flow rule's curvature (one pass over the pairs' differences) equals the earlier two-pass ball sums and
+    THOR's point-by-point np.cov + np.linalg.eig to rounding (1e-12 relative, 1e-15 absolute where the ball is
+    planar and every formula gives noise) on curved / noisy / grid-like faces, in any point order; exactly planar
+    axis-aligned balls give exactly 0."""
+    from facts_reference import face_curvature_reference, face_curvature_thor
 
     from thor2exp.geometry.facts import _face_curvature
 
@@ -351,7 +358,28 @@ def test_face_curvature_equals_the_reference_bit_for_bit(rng):
             for compat in (True, False):
                 got = _face_curvature(pts[order], 0.05, compat)
                 ref = face_curvature_reference(pts[order], 0.05, compat)
-                assert np.array_equal(got, ref, equal_nan=True)
+                assert np.all(np.isfinite(got))
+                np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
+        small = pts[:300]
+        np.testing.assert_allclose(_face_curvature(small, 0.05, True), face_curvature_thor(small, 0.05),
+                                   rtol=1e-12, atol=1e-15)
+    assert np.array_equal(_face_curvature(faces[2], 0.05, True), np.zeros(40))  # z = 0 exactly: no noise
+    assert not np.allclose(_face_curvature(faces[0], 0.05, True), 0.0)  # the curved face is not flat
+
+
+def test_eigvals_equal_eig_bit_for_bit(rng):
+    """The curvature takes THOR's np.linalg.eig eigenvalues from np.linalg.eigvals (geev without eigenvectors):
+    the same values bit for bit, in the same (LAPACK, unsorted) order, complex pairs included, on symmetric
+    matrices like the ball covariances (random, rounded, nearly planar, nearly repeated eigenvalues)."""
+    a = rng.normal(size=(3000, 3, 3))
+    sym = (a + a.transpose(0, 2, 1)) / 2
+    flat = np.einsum("mij,mkj->mik", a * [1.0, 1.0, 1e-7], a * [1.0, 1.0, 1e-7])
+    mats = [sym, np.round(sym, 1), flat, np.eye(3) + 1e-9 * sym, np.einsum("mij,mkj->mik", a, a)]
+    for m in mats:
+        ev, vals = np.linalg.eig(m)[0], np.linalg.eigvals(m)
+        assert ev.dtype == vals.dtype and np.array_equal(ev, vals)
+    assert np.array_equal(np.linalg.eig(np.round(sym, 1))[0].view(np.float64),
+                          np.linalg.eigvals(np.round(sym, 1)).view(np.float64))
 
 
 def test_segment_gradient_equals_numpy_per_segment(rng):

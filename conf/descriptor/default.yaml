@@ -36,7 +36,7 @@ synthetic:                  # §2.3 (proposal), §3.1, §4.1 training views
   authors_center: [300.0, 400.0]   # (row, column)
 facts:                      # §6.4 view facts
   knn: 30                   # normals: Open3D estimate_normals default
-  knn_backend: open3d       # exact KNN by open3d (nanoflann) | scipy (cKDTree)
+  knn_backend: open3d       # normals by Open3D's estimate_normals (THOR's routine) | scipy (cKDTree + numpy PCA)
   normal_stride: 1          # 1 = exact; s > 1 labels every s-th point only (approximate, faster)
   area_tolerance: 0.2       # the 20 % rule of cmp2 / cmp3
   flow_radius: 0.05         # curvature neighbourhood of the flow rule (scaled units)

@@ -48,9 +48,10 @@ class FactsParams:
     """View-fact parameters (spec §6.4; defaults = THOR).
 
     * ``knn``: neighbours of the normal estimate (Open3D default 30, the point itself included).
-    * ``knn_backend``: exact k-nearest-neighbour search by ``"open3d"`` (its nanoflann KD-tree,
-      ``open3d.core.nns``; ~1.5x faster here) or ``"scipy"`` (``cKDTree``). Both return the same neighbour sets
-      up to exact distance ties.
+    * ``knn_backend``: ``"open3d"`` (default): Open3D's own ``estimate_normals`` (the routine THOR calls; with
+      ``normal_stride`` > 1, Open3D's nanoflann KNN ``open3d.core.nns`` and the vectorised PCA) or ``"scipy"``
+      (``cKDTree`` KNN and the vectorised PCA). Both return the same neighbour sets up to exact distance ties and
+      the same normals to rounding.
     * ``normal_stride``: 1 (default, THOR) labels every object point by its normal. s > 1 estimates normals for
       every s-th object point only (in row order; all points stay neighbour candidates), so the face counts and the
       flow rule's face point sets come from that sample: an APPROXIMATION for speed, s times fewer KNN queries.
@@ -247,14 +248,19 @@ def estimate_normals(rows: np.ndarray, knn: int = 30, camera: np.ndarray | None 
     smallest eigenvalue. With ``camera`` (3,), each normal n is negated where n·(camera − p) < 0.
     Returns (Q, 3) float64.
 
-    The search runs over ``rows[:n_query]`` first; a query whose k-th neighbour is farther than one of the
-    remaining rows (THOR: the two far-away camera markers) is searched again over all rows, so the result is
-    exact.
+    ``backend="open3d"`` with ``stride=1`` (the default) calls Open3D's own ``estimate_normals`` (KNN search,
+    covariance and ``FastEigen3x3`` in C++, what THOR calls) over all rows and keeps the first ``n_query``: ~1.5x
+    faster than the vectorised path below, with the same face labels (every one of the 88,669 points of the
+    benchmark frames' flow-rule objects). Otherwise (``"scipy"``, or a stride): the vectorised path; its search
+    runs over ``rows[:n_query]`` first, and a query whose k-th neighbour is farther than one of the remaining rows
+    (THOR: the two far-away camera markers) is searched again over all rows, so the result is exact.
     """
     rows = np.asarray(rows, dtype=np.float64)
     nq = len(rows) if n_query is None else int(n_query)
     q = np.arange(0, nq, int(stride))
     k = min(int(knn), len(rows))
+    if backend == "open3d" and int(stride) == 1 and k >= 3:
+        return _open3d_normals(rows, k, camera)[:nq]
     if k < 3:
         normals = np.tile([0.0, 0.0, 1.0], (len(q), 1))
     else:
@@ -268,6 +274,20 @@ def estimate_normals(rows: np.ndarray, knn: int = 30, camera: np.ndarray | None 
         flip = np.einsum("mi,mi->m", normals, np.asarray(camera, dtype=np.float64) - rows[q]) < 0
         normals[flip] = -normals[flip]
     return normals
+
+
+def _open3d_normals(rows: np.ndarray, k: int, camera: np.ndarray | None) -> np.ndarray:
+    """Open3D's ``estimate_normals(KDTreeSearchParamKNN(k))`` (+ ``orient_normals_towards_camera_location``) of
+    every row, (M, 3) float64."""
+    import open3d as o3d
+
+    if not (rows.flags.writeable and rows.flags.c_contiguous):
+        rows = np.array(rows)  # Vector3dVector takes only writeable C-ordered arrays
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rows))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k))
+    if camera is not None:
+        pc.orient_normals_towards_camera_location(np.asarray(camera, dtype=np.float64))
+    return np.asarray(pc.normals)
 
 
 def _knn_with_extras(rows: np.ndarray, n_main: int, q: np.ndarray, k: int, backend: str) -> np.ndarray:
@@ -380,42 +400,47 @@ _FLOW_AXES = {  # face axis -> ((line axis, u axis), (line axis, u axis), w axis
 
 
 def _face_curvature(pts: np.ndarray, radius: float, compat: bool) -> np.ndarray:
-    """Curvature (N,) per point from the covariance of its radius neighbourhood (self included, d <= r)."""
+    """Curvature (N,) per point from the covariance of its radius neighbourhood (self included, d <= r).
+
+    THOR's statistic: per point, the unbiased covariance of its ball (``np.cov``; a one-point ball gives NaN -> 0),
+    ``np.linalg.eig`` eigenvalues in LAPACK order, curvature = ev[2] / Σ ev (``compat=False``: ``eigvalsh``,
+    λ_min / Σ λ).
+
+    The ball sums come from the face's pairs (i < j, |pi − pj| <= r, scipy's ball) and their differences
+    δ = pj − pi: per point p, c = 1 + its pairs, s1 = Σ (pk − pp) and s2 = Σ (pk − pp)(pk − pp)ᵀ over its ball
+    (a pair adds ±δ to s1 and the same δ δᵀ to s2 of both its ends), cov = (s2 − s1 s1ᵀ / c) / (c − 1): the
+    scatter about the point itself, moved to the ball's mean. Every term is of the ball's size (|δ| <= r), so it
+    rounds like the two-pass formula (mean first) without a second pass over both directions of every pair (~1.6x
+    faster). Not bit for bit the earlier two-pass sums (``tests/facts_reference.py``), nor THOR's (``np.cov`` sums
+    by BLAS): on the 231 flow-rule faces of the benchmark frames the curvatures agree with the two-pass ones to
+    1e-16 absolute; they differ relatively only where the ball is exactly planar and every formula gives rounding
+    noise (|curvature| < 1e-16). docs/DEVIATIONS.md "Flow rule".
+    """
     from scipy.spatial import cKDTree
 
     n = len(pts)
     pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray")  # i < j, |pi - pj| <= r (scipy KDTree ball)
-    # Each neighbourhood is summed in ascending index order (as the ball query lists it). ``bincount`` adds its
-    # weights in array order, so it suffices that every point's entries appear in ascending order of the other
-    # point; entries of different points may interleave. With the pairs sorted by (i, j): the (owner j, other i)
-    # entries list, for each j, its smaller neighbours ascending; then the point itself; then the (owner i,
-    # other j) entries its larger neighbours ascending. One sort of the n * i + j keys instead of a lexsort of
-    # both directions (~5x faster, the same sums bit for bit). The keys are sorted as int32 where they fit (~1.7x
-    # faster than int64; the same sorted values).
-    if n * n < 2 ** 31:
-        key = np.sort(pairs[:, 0].astype(np.int32) * np.int32(n) + pairs[:, 1].astype(np.int32)).astype(np.int64)
-    else:  # pragma: no cover (faces of more than 46,340 points)
-        key = np.sort(pairs[:, 0].astype(np.int64) * n + pairs[:, 1])
-    lo, hi = np.divmod(key, n)
-    ar = np.arange(n, dtype=np.int64)
-    owner = np.concatenate([hi, ar, lo])
-    other = np.concatenate([lo, ar, hi])
-    lens = np.bincount(owner, minlength=n)
-    cols = [np.ascontiguousarray(pts[:, i])[other] for i in range(3)]
-    d = [c - (np.bincount(owner, c, n) / lens)[owner] for c in cols]
-    cov = np.zeros((n, 3, 3))
-    for i in range(3):
-        for j in range(i, 3):
-            s = np.bincount(owner, d[i] * d[j], n)
-            cov[:, i, j] = s
-            cov[:, j, i] = s
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = [np.ascontiguousarray(pts[:, a]) for a in range(3)]
+    d = [c.take(j) - c.take(i) for c in d]  # δ per axis (column gathers: ~4x faster than pts[j] - pts[i])
+    cnt = 1.0 + np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+    s1 = [np.bincount(i, x, n) - np.bincount(j, x, n) for x in d]
+    cov = np.empty((n, 3, 3))
     with np.errstate(invalid="ignore", divide="ignore"):
-        cov = cov / (lens - 1)[:, None, None]  # np.cov is unbiased; one neighbour -> NaN -> 0 as THOR
+        for a in range(3):
+            for b in range(a, 3):
+                w = d[a] * d[b]
+                v = (np.bincount(i, w, n) + np.bincount(j, w, n) - s1[a] * s1[b] / cnt) / (cnt - 1)
+                cov[:, a, b] = v  # np.cov is unbiased; a one-point ball -> NaN -> 0 as THOR
+                cov[:, b, a] = v
     cov = np.nan_to_num(cov, nan=0.0, posinf=0.0, neginf=0.0)
     if compat:
         # LAPACK order, NOT sorted (THOR's quirk). np.linalg.eig (general geev) may return a complex-conjugate pair
         # for nearly repeated eigenvalues; THOR then crashes in iqr, we keep the real part (docs/DEVIATIONS.md).
-        ev = np.linalg.eig(cov)[0].real
+        # eigvals is geev without the eigenvectors: the same QR iterations on the same values, so the same
+        # eigenvalues bit for bit and in the same order (checked on 85,496 ball covariances of the benchmark frames
+        # and by tests/test_geometry_facts.py on this machine's LAPACK), ~2x faster.
+        ev = np.linalg.eigvals(cov).real
         third = ev[:, 2]
     else:
         ev = np.linalg.eigvalsh(cov)
