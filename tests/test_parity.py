@@ -104,7 +104,8 @@ def test_reference_preset_reproduces_thor_on_the_parity_set(parity_dir, parity_r
     # the flow rule decides three of the objects; 2/0000 label 1 is the one a NaN flow used to get wrong
     assert sorted(flow_objects) == ["1/0002_idx5", "2/0000_idx1", "2/0002_idx1"]
     assert got["2/0000_idx1"].view.model_sets == ("side", "top")
-    print(f"parity: {len(got)} objects, max |TOPS - THOR| = {worst:.2e}")
+    print(f"parity: {len(got)} objects, max |TOPS - THOR| = {worst:.2e}; flows "
+          f"{ {k: got[k].view.flows for k in flow_objects} }")
 
 
 def test_reference_preset_walks_the_flow_in_thors_point_order(parity_root):

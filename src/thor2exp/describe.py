@@ -59,7 +59,9 @@ __all__ = [
 #: entries computed by older code are not reused. 2: planar clouds get a 2-D-hull OBB instead of a skip.
 #: 3: the flow rule takes u and w from the unrounded points (THOR's getGrad), a NaN flow is a DegenerateFlow skip,
 #: and the view facts' 0-based ``layer`` became the 1-based ``layers`` (the L of X_L) in the cached records.
-DESCRIBE_VERSION = 3
+#: 4: the flow rule's curvature sums the pairs' differences once (equal to rounding) and the normals come from
+#: Open3D's own estimate_normals (equal to rounding): flows move in their last bits.
+DESCRIBE_VERSION = 4
 
 
 @dataclass(frozen=True)
