@@ -23,11 +23,13 @@
   procedural objects (every occlusion level and category, both environments) and 72 frames of the real scanned
   meshes of ``../shared/assets/meshes`` (skipped when absent); ``--quick``: 6 frames of each. Through the public
   API, per frame: reading (``UWISReader.load``; also with one decoding thread, and with every PNG decoded by
-  OpenCV, as before the fast PNG path of ``thor2exp.data.pngdecode``), describing the evaluated instances in one process (``describe_frame``), on a pool of
-  2 (``FrameDescriber(workers=2, policy="pool")``) and with the default measured policy (``policy="auto"``), and
-  the pipelined dataset pass (``FrameDescriber.describe_reader``) as wall time per frame: with 2 workers (whole
-  frames read and described in the workers), with ``policy="local"`` and with ``workers=1`` (a thread reads ahead
-  while the calling process describes); every pass's results are checked equal to ``describe_frame``'s. Medians
+  OpenCV, as before the fast PNG path of ``thor2exp.data.pngdecode``), describing the evaluated instances in one
+  process (``describe_frame``), on a pool of 2 (``FrameDescriber(workers=2, policy="pool")``) and with the default
+  measured policy (``policy="auto"``), and the pipelined dataset pass (``FrameDescriber.describe_reader``) as wall
+  time per frame: with 2 workers (whole frames read and described in the workers), with ``policy="local"`` and
+  with ``workers=1`` (a thread reads ahead while the calling process describes); each describer first runs a
+  2-frame pass that starts its pool (``warmup_s``; once per describer), so the timed pass shows what a frame costs
+  in a long dataset pass; every pass's results are checked equal to ``describe_frame``'s. Medians
   and 95th percentiles over the frames (each frame the fastest of its passes: 2 passes, 1 with ``--quick``), the
   process's CPU time beside them and the 1-minute load average on every row. Targets (issue 10, 2 quiet cores):
   read <= 15 ms median, describe <= 25 ms median / <= 60 ms p95, pass <= 35 ms per frame, and the default
@@ -337,6 +339,12 @@ def realistic_frame_rows(quick: bool, palette) -> list[dict]:
                                    same_as_describe_frame=bool(same), load_1min=_load()))
         for workers, policy in ((2, "auto"), (2, "local"), (1, "auto")):
             with FrameDescriber(params, palette, workers=workers, policy=policy) as d:
+                # A short first pass starts the pool (worker processes, imports, stencils: once per describer,
+                # reported as warmup_s) so that the timed pass shows the per-frame cost of a long dataset pass.
+                t0 = time.perf_counter()
+                for _ in d.describe_reader(UWISReader(root), frame_ids=ids[:2]):
+                    pass
+                warm = time.perf_counter() - t0
                 t0, c0 = time.perf_counter(), time.process_time()
                 got = [item.result for item in d.describe_reader(UWISReader(root))]
                 n = len(got)
@@ -350,5 +358,6 @@ def realistic_frame_rows(quick: bool, palette) -> list[dict]:
             rows.append(result(f"{tag}: dataset pass, read + describe pipelined (describe_reader, {how})",
                                per, "ms/frame", target="<= 35 ms per frame" if main else "same results",
                                ok=(per <= 35 and same) if main else same, frames=n, cpu_ms_main=round(cpu, 2),
+                               warmup_s=round(warm, 2),
                                same_as_describe_frame=bool(same), load_1min=_load()))
     return rows
