@@ -26,11 +26,11 @@
   OpenCV, as before the fast PNG path of ``thor2exp.data.pngdecode``), describing the evaluated instances in one
   process (``describe_frame``), on a pool of 2 (``FrameDescriber(workers=2, policy="pool")``) and with the default
   measured policy (``policy="auto"``), and the pipelined dataset pass (``FrameDescriber.describe_reader``) as wall
-  time per frame: with 2 workers (whole frames read and described in the workers), with ``policy="local"`` and
-  with ``workers=1`` (a thread reads ahead while the calling process describes); each describer first runs a
-  2-frame pass that starts its pool (``warmup_s``; once per describer), so the timed pass shows what a frame costs
-  in a long dataset pass; every pass's results are checked equal to ``describe_frame``'s. Medians
-  and 95th percentiles over the frames (each frame the fastest of its passes: 2 passes, 1 with ``--quick``), the
+  time per frame: with 2 workers (whole frames read and described in the workers; also with ``pixels=False``, the
+  frames' image arrays not sent back), with ``policy="local"`` and with ``workers=1`` (a thread reads ahead while
+  the calling process describes); each describer first runs a 2-frame pass that starts its pool (``warmup_s``;
+  once per describer), so the timed pass shows what a frame costs in a long dataset pass; every pass's results
+  are checked equal to ``describe_frame``'s. Medians and 95th percentiles over the frames (each frame the fastest of its passes: 2 passes, 1 with ``--quick``), the
   process's CPU time beside them and the 1-minute load average on every row. Targets (issue 10, 2 quiet cores):
   read <= 15 ms median, describe <= 25 ms median / <= 60 ms p95, pass <= 35 ms per frame, and the default
   describer never slower than one process.
@@ -337,7 +337,7 @@ def realistic_frame_rows(quick: bool, palette) -> list[dict]:
                                    target="<= 1.1 x min(one process, pool)", ok=med <= 1.1 * best and same,
                                    p95_ms=round(p95, 2), frames_pool=counts["pool"], frames_local=counts["local"],
                                    same_as_describe_frame=bool(same), load_1min=_load()))
-        for workers, policy in ((2, "auto"), (2, "local"), (1, "auto")):
+        for workers, policy, pixels in ((2, "auto", True), (2, "auto", False), (2, "local", True), (1, "auto", True)):
             with FrameDescriber(params, palette, workers=workers, policy=policy) as d:
                 # A short first pass starts the pool (worker processes, imports, stencils: once per describer,
                 # reported as warmup_s) so that the timed pass shows the per-frame cost of a long dataset pass.
@@ -346,14 +346,15 @@ def realistic_frame_rows(quick: bool, palette) -> list[dict]:
                     pass
                 warm = time.perf_counter() - t0
                 t0, c0 = time.perf_counter(), time.process_time()
-                got = [item.result for item in d.describe_reader(UWISReader(root))]
+                got = [item.result for item in d.describe_reader(UWISReader(root), pixels=pixels)]
                 n = len(got)
                 per = (time.perf_counter() - t0) * 1e3 / max(n, 1)
                 cpu = (time.process_time() - c0) * 1e3 / max(n, 1)
             same = n == len(refs) and all(_same_results(a, b) for a, b in zip(got, refs))
-            how = {(2, "auto"): "workers=2: frames read and described in the workers",
-                   (2, "local"): "workers=2, policy=local: read on a thread, described here",
-                   (1, "auto"): "workers=1: read on a thread, described here"}[(workers, policy)]
+            how = {(2, "auto", True): "workers=2: frames read and described in the workers",
+                   (2, "auto", False): "workers=2, pixels=False: results and frame metadata only",
+                   (2, "local", True): "workers=2, policy=local: read on a thread, described here",
+                   (1, "auto", True): "workers=1: read on a thread, described here"}[(workers, policy, pixels)]
             main = workers == 2 and policy == "auto"
             rows.append(result(f"{tag}: dataset pass, read + describe pipelined (describe_reader, {how})",
                                per, "ms/frame", target="<= 35 ms per frame" if main else "same results",

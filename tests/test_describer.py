@@ -327,3 +327,34 @@ def test_describe_reader_pass_equals_frame_by_frame(tmp_path, workers):
             assert reader.skips.by_reason["corrupt_input"] == 4 * 5  # counted on the 4 full passes only
     with FrameDescriber(DescribeParams(), None) as d, pytest.raises(DatasetError, match="000001_depth.png"):
         list(d.describe_reader(UWISReader(tmp_path, strict=True)))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_describe_reader_without_pixels(tmp_path, workers):
+    """pixels=False: the same results and frame metadata, the image arrays None, and no RAM file written by the
+    workers (the shm folder stays empty while frames are in flight); a non-bool is refused."""
+    import time
+
+    from thor2exp.data import UWISReader
+
+    _uwis_tree(tmp_path / "data")
+    reader = UWISReader(tmp_path / "data")
+    shm = tmp_path / "shm"
+    shm.mkdir()
+    with FrameDescriber(DescribeParams(), None, workers=workers, policy="pool" if workers > 1 else "auto") as d:
+        d.shm_dir = str(shm)
+        full = list(d.describe_reader(reader))
+        light = []
+        for item in d.describe_reader(reader, read_ahead=3, pixels=False):
+            time.sleep(0.05)  # let the workers finish the frames in flight
+            assert not list(shm.iterdir())
+            light.append(item)
+        assert [a.frame.frame_id for a in light] == [b.frame.frame_id for b in full] and len(full) == 3
+        for a, b in zip(light, full):
+            assert a.frame.rgb is a.frame.depth_m is a.frame.labels is a.frame.points is None
+            assert b.frame.rgb is not None
+            for name in ("instances", "tags", "intrinsics", "ignored", "source_names", "skipped"):
+                assert getattr(a.frame, name) == getattr(b.frame, name), name
+            _same(a.result, b.result)
+        with pytest.raises(FrameInputError, match="pixels"):
+            next(d.describe_reader(reader, pixels=1))

@@ -131,10 +131,11 @@ def _install_reader(token: int, reader: "FrameReader", shm_dir: str | None = Non
     return os.getpid()
 
 
-def _pass_task(token: int, frame_id: str) -> tuple[str, Any, Any]:
+def _pass_task(token: int, frame_id: str, pixels: bool = True) -> tuple[str, Any, Any]:
     """Read frame ``frame_id`` with the installed reader and describe its evaluated instances, in this worker.
 
-    Returns ``("corrupt", FrameDecodeError, None)`` or ``("ok", shipped frame, FrameResult)``."""
+    Returns ``("corrupt", FrameDecodeError, None)`` or ``("ok", shipped frame, FrameResult)`` (``pixels=False``:
+    the frame without its image arrays, pickled: nothing to write to the RAM file)."""
     from .data.frames import FrameDecodeError
 
     have, reader = _WORKER.get("reader", (None, None))
@@ -146,7 +147,16 @@ def _pass_task(token: int, frame_id: str) -> tuple[str, Any, Any]:
         return "corrupt", e, None
     res = describe_frame(frame.rgb, frame.depth_m, frame.labels, frame.intrinsics, _WORKER["params"],
                          _WORKER["palette"], sorted(frame.instances))
+    if not pixels:
+        return "ok", _without_pixels(frame), res
     return "ok", _ship_frame(frame, _WORKER.get("shm_dir")), res
+
+
+def _without_pixels(frame: "Frame") -> "Frame":
+    """``frame`` with its image arrays (rgb, depth_m, labels, points) set to None; the rest kept."""
+    import dataclasses
+
+    return dataclasses.replace(frame, rgb=None, depth_m=None, labels=None, points=None)
 
 
 # -- frames from the workers to the calling process, through shared memory ------------------------------------------
@@ -500,7 +510,8 @@ class FrameDescriber:
         return res
 
     def describe_reader(self, reader: "FrameReader", frame_ids: Sequence[str] | None = None,
-                        counter: "SkipCounter | None" = None, read_ahead: int = 2) -> Iterator[DescribedFrame]:
+                        counter: "SkipCounter | None" = None, read_ahead: int = 2, *, pixels: bool = True
+                        ) -> Iterator[DescribedFrame]:
         """A dataset pass: every frame of ``reader`` read and described, the reading of the next frames overlapped
         with the describing of the current one.
 
@@ -518,26 +529,33 @@ class FrameDescriber:
         in ``counter`` (default: ``reader.skips``) and a strict reader raises; the skips of the describing step are
         in each ``result.skipped``. Results are those of ``describe_frame`` on each frame. Leaving the loop early
         stops the reading thread.
+
+        ``pixels=False``: each ``item.frame`` keeps its metadata (``frame_id``, ``tags``, ``intrinsics``,
+        ``instances``, ``ignored``, ``source_names``, ``skipped``) but not its image arrays (``rgb``, ``depth_m``,
+        ``labels``, ``points`` are None), for a pass that keeps only the results: the workers then do not write
+        the ~10 MB of a 1280 x 720 frame to the RAM file (~5 ms of a worker's CPU per frame).
         """
         if isinstance(read_ahead, bool) or not isinstance(read_ahead, int) or read_ahead < 1:
             raise FrameInputError(f"read_ahead={read_ahead!r} must be an integer >= 1")
+        if not isinstance(pixels, bool):
+            raise FrameInputError(f"pixels={pixels!r} must be True or False")
         if self._closed:
             raise DescriberError("this FrameDescriber is closed; create a new one")
         ids = reader.frame_ids() if frame_ids is None else list(frame_ids)
         if self.workers > 1 and self.policy != "local":
             if _picklable(reader):
-                yield from self._pass_on_pool(reader, ids, counter, read_ahead)
+                yield from self._pass_on_pool(reader, ids, counter, read_ahead, pixels)
                 return
         ahead = _ReadAhead(reader, ids, counter, read_ahead)
         try:
             for frame in ahead:
                 res = self.describe(frame.rgb, frame.depth_m, frame.labels, frame.intrinsics, sorted(frame.instances))
-                yield DescribedFrame(frame, res)
+                yield DescribedFrame(frame if pixels else _without_pixels(frame), res)
         finally:
             ahead.close()
 
-    def _pass_on_pool(self, reader: "FrameReader", ids: Sequence[str],
-                      counter: "SkipCounter | None", read_ahead: int) -> Iterator[DescribedFrame]:
+    def _pass_on_pool(self, reader: "FrameReader", ids: Sequence[str], counter: "SkipCounter | None",
+                      read_ahead: int, pixels: bool = True) -> Iterator[DescribedFrame]:
         # Whole frames to the workers: each reads its frame (decoding is half of a frame's work) and describes it;
         # the frame comes back through shared memory. Up to workers + read_ahead frames are in flight.
         import collections
@@ -557,7 +575,7 @@ class FrameDescriber:
         def submit_next() -> None:
             fid = next(todo, None)
             if fid is not None:
-                pending.append((fid, pool.submit(_pass_task, token, fid)))
+                pending.append((fid, pool.submit(_pass_task, token, fid, pixels)))
 
         try:
             for f in [pool.submit(_install_reader, token, reader, self.shm_dir) for _ in range(self.workers)]:
