@@ -261,7 +261,10 @@ def big_views(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.mark.parametrize("sig, group, code", [(signal.SIGTERM, False, 143), (signal.SIGINT, True, 130)])
+# SIGTERM of an app with workers stays in the default suite through thor2-main and thor2-render (below); this
+# app's SIGTERM variant (~17 s) runs with -m slow.
+@pytest.mark.parametrize("sig, group, code", [pytest.param(signal.SIGTERM, False, 143, marks=pytest.mark.slow),
+                                              (signal.SIGINT, True, 130)])
 def test_prepare_stops_its_workers_on_a_signal(big_views, tmp_path, sig, group, code):
     args = [f"dataset.root={big_views}", "cache_dir=cache", "~colornet", "workers=2", "progress=false"]
     rc, out, err, alive = _stop(tmp_path, "thor2-prepare", args, sig, group)
