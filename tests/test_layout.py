@@ -191,6 +191,7 @@ def _run_pytest(tmp_path: Path, **env: str) -> subprocess.CompletedProcess:
                           cwd=tmp_path, env={**clean, **env}, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow  # ~18 s (four pytest subprocesses); .ci/run's THOR2EXP_REQUIRE_SHARED is checked below
 def test_shared_meshes_skip_locally_but_fail_where_required(tmp_path):
     missing = str(tmp_path / "no_shared_here")
     r = _run_pytest(tmp_path, THOR2EXP_SHARED=missing)

@@ -260,6 +260,7 @@ def test_wandb_logger_is_offline_inside_the_run_folder_and_opens_no_network_sock
     assert (tmp_path / "library" / "m1" / "top" / "L1" / "model.json").is_file()
 
 
+@pytest.mark.slow  # ~15 s (two gloo ranks); the single-process training paths stay in the default suite
 def test_ddp_on_cpu_with_two_gloo_processes(lib, tmp_path):
     over = base_overrides(lib, tmp_path, "family=m1", "view_set=top", "layers=[1,2]", "train.epochs=2", "trainer=ddp",
                           f"hydra.run.dir={tmp_path / 'run'}")
