@@ -79,7 +79,7 @@ def read_rgb(path: Path, *, swap_rb: bool = False, shape: tuple[int, int] | None
 
     A 4-channel (BGRA) file loses its alpha channel. ``shape`` = expected (H, W), checked when given.
     Plain 8-bit RGB PNGs (the colour images of UW-IS, OCID and our scenes) are decoded by libdeflate + libspng
-    (:mod:`thor2exp.data.pngdecode`: the same pixels as OpenCV, ~30 % less CPU, outside the GIL); every other file,
+    (:mod:`thor2exp.data.pngdecode`: the same pixels as OpenCV, about half its CPU, outside the GIL); every other file,
     and any file that path refuses, by OpenCV.
     """
     path = Path(path)

@@ -257,10 +257,10 @@ def estimate_normals(rows: np.ndarray, knn: int = 30, camera: np.ndarray | None 
     """
     rows = np.asarray(rows, dtype=np.float64)
     nq = len(rows) if n_query is None else int(n_query)
-    q = np.arange(0, nq, int(stride))
     k = min(int(knn), len(rows))
     if backend == "open3d" and int(stride) == 1 and k >= 3:
         return _open3d_normals(rows, k, camera)[:nq]
+    q = np.arange(0, nq, int(stride))
     if k < 3:
         normals = np.tile([0.0, 0.0, 1.0], (len(q), 1))
     else:
@@ -421,8 +421,8 @@ def _face_curvature(pts: np.ndarray, radius: float, compat: bool) -> np.ndarray:
     n = len(pts)
     pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray")  # i < j, |pi - pj| <= r (scipy KDTree ball)
     i, j = pairs[:, 0], pairs[:, 1]
-    d = [np.ascontiguousarray(pts[:, a]) for a in range(3)]
-    d = [c.take(j) - c.take(i) for c in d]  # δ per axis (column gathers: ~4x faster than pts[j] - pts[i])
+    cols = [np.ascontiguousarray(pts[:, a]) for a in range(3)]
+    d = [c.take(j) - c.take(i) for c in cols]  # δ per axis (column gathers: ~4x faster than pts[j] - pts[i])
     cnt = 1.0 + np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
     s1 = [np.bincount(i, x, n) - np.bincount(j, x, n) for x in d]
     cov = np.empty((n, 3, 3))
