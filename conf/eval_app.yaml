@@ -33,6 +33,7 @@ rules:                     # THOR's rule codes (spec §6.6), thor2exp.eval.rules
   procedural_seed: 0
   tolerance: 0.2           # the 20 % threshold
 expect_weights: null       # null | last | best: require the library's models to have these weights
+bn_statistics: trained     # trained (THOR) | recalibrated: BatchNorm statistics re-estimated after training (ablation=bn_recalibration)
 prepare: true              # compute missing evaluation descriptors (false: only load; missing = error)
 prepare_workers: 1
 batch_size: 1024

@@ -24,6 +24,7 @@ defaults:
   - ablation: thor2          # conf/ablation/<name>.yaml (thor | m2_only | thor2 | ...)
 
 experiment: ???           # set by conf/experiment/<name>.yaml
+experiment_notes: []       # lines the experiment wants printed with every run and table (e.g. "reduced recipe")
 seed: 0                    # training seed (weights, dropout, shuffles); the sweep axis
 data_root: ${paths.output_root}/run_data   # renders, libraries (library/<key>/seed<seed>), evaluations (eval/<key>)
 cache_dir: ${paths.cache_dir}
@@ -121,6 +122,7 @@ rules:
   procedural_seed: 0
   tolerance: 0.2
 expect_weights: null
+bn_statistics: trained     # trained (THOR) | recalibrated (ablation=bn_recalibration: BN statistics re-estimated after training)
 eval_stage:                # the other thor2-eval keys
   batch_size: 1024
   frames_per_unit: 64

@@ -13,9 +13,18 @@ from pathlib import Path
 import pytest
 import yaml
 
-from thor2exp.aggregate import IncomparableRuns, build_table, collect, main, to_latex, to_markdown, write_table
+import re
+
+from thor2exp.aggregate import (IncomparableRuns, build_table, collect, main, paper_view, to_latex, to_markdown,
+                                write_table)
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _row(md: str, label: str, *cells: str) -> bool:
+    """Whether the aligned markdown ``md`` has a row ``label`` whose first cells are ``cells`` (padding ignored)."""
+    pat = r"\|\s*" + re.escape(label) + r"\s*\|" + "".join(r"\s*" + re.escape(c) + r"\s*\|" for c in cells)
+    return re.search(pat, md) is not None
 
 
 def _job(sweep: Path, num: int, seed: int, ablation: str = "thor2", acc=None, finished=True, **changes):
@@ -48,7 +57,9 @@ def test_two_seeds_give_mean_and_std(tmp_path, capsys):
     assert rows["M2 only"][0][1] == pytest.approx(0.0)
     assert [label for label, _ in t.rows] == ["THOR", "M2 only", "THOR2"]
     md = to_markdown(t)
-    assert "| THOR | 70.0 ± 14.1 |" in md and "| THOR2 | 80.0 ± 14.1 |" in md
+    # no environment x occlusion / camera conditions: no paper layout, the detail table (rows = conditions)
+    assert paper_view(t) is None and "no paper layout" in md
+    assert _row(md, "All", "70.0 ± 14.1", "50.0 ± 0.0", "80.0 ± 14.1")
     assert r"\toprule" in to_latex(t) and r"70.0 $\pm$ 14.1" in to_latex(t)
     assert main([str(tmp_path)]) == 0
     assert "70.0 ± 14.1" in capsys.readouterr().out
@@ -137,9 +148,12 @@ def test_vit_rows_sit_beside_the_thor_rows_with_their_note(tmp_path):
     assert n == 2 and mean == pytest.approx(0.4) and std == pytest.approx(0.1414213562, rel=1e-6)
     assert f"note {note}" in t.footer and sum(f.startswith("note ") for f in t.footer) == 1
     assert main([str(tmp_path)]) == 0
-    assert "| ViT | 40.0 ± 14.1 | 20.0 ± 7.1 |" in (tmp_path / "table.md").read_text()
+    md = (tmp_path / "table.md").read_text()
+    assert _row(md, "All", "70.0 ± 14.1", "50.0 ± 0.0", "70.0 ± 0.0", "40.0 ± 14.1", "70.0")
+    assert _row(md, "All", "30.0") and max(len(line) for line in md.splitlines()) <= 100
+    assert _row(md, "occlusion: 1", "35.0 ± 7.1", "25.0 ± 0.0", "35.0 ± 0.0", "20.0 ± 7.1")
     assert "ViT,All,0.400000,0.141421,2" in (tmp_path / "table.csv").read_text()
-    assert r"ViT & 40.0 $\pm$ 14.1" in (tmp_path / "table.tex").read_text()
+    assert r"40.0 $\pm$ 14.1" in (tmp_path / "table.tex").read_text()
     assert (tmp_path / "table.png").stat().st_size > 0
 
 
@@ -176,7 +190,7 @@ def test_the_bootstrap_interval_is_pooled_over_seeds(tmp_path):
     assert 0.0 <= lo < 2 / 3 < hi <= 1.0 and iv["M2 only"][cols.index("shape:can")] == (lo, hi)
     assert build_table(collect(tmp_path)).intervals == t.intervals    # seeded: the same table twice
     md = to_markdown(t)
-    assert "95 % bootstrap interval (%) pooled over seeds [1, 2]" in md and "| THOR | [50.0, 50.0] |" in md
+    assert "95 % bootstrap interval (%) pooled over seeds [1, 2]" in md and _row(md, "All", "[50.0, 50.0]")
     assert "[50.0, 50.0]" in to_latex(t)
     write_table(t, tmp_path / "out", plot=False)
     assert "THOR,All,0.500000,0.707107,2,0.500000,0.500000" in (tmp_path / "out" / "table.csv").read_text()
@@ -192,3 +206,75 @@ def test_no_pooled_interval_when_seeds_evaluated_other_objects_or_lack_predictio
     t = build_table(collect(tmp_path))
     assert all(c is None for row in t.intervals for c in row)
     assert "THOR2: no pooled bootstrap interval (the seeds evaluated different objects)" in to_markdown(t)
+
+
+def _uwis_acc(base: float) -> dict[str, float]:
+    """Accuracy columns as thor2-run writes them for UW-IS-style scenes (environment x occlusion, ...)."""
+    acc = {"All": base, "environment=lounge": base, "environment=warehouse": base, "occlusion=none": base,
+           "category=food": base / 2}
+    for i, (e, o) in enumerate((e, o) for e in ("lounge", "warehouse") for o in ("high", "low", "none")):
+        acc[f"environment,occlusion={e},{o}"] = base + i / 100
+    return acc
+
+
+def test_table_ii_layout_leads_with_the_papers_rows_and_keeps_the_rest_narrow(tmp_path):
+    for num, seed, b in ((0, 1, 0.5), (1, 2, 0.6)):
+        acc = {m: _uwis_acc(b + k / 10) for k, m in enumerate(("thor", "m2_only", "thor2", "vit"))}
+        _job(tmp_path, num, seed, accuracy=acc, experiment_notes=["demo: reduced data"],
+             train={"convergence": {"n_models": 36, "n_not_converged": 1, "n_unknown": 0,
+                                    "not_converged": [{"model": "m1/top/L6", "reasons": ["x"]}]}},
+             library={"dir": f"/lib/seed{seed}"})
+    for num, abl in enumerate(("fusion_mean", "fusion_product", "fusion_calibrated", "fusion_percentile"), 2):
+        for k, seed in enumerate((1, 2)):
+            acc = {m: _uwis_acc(0.4 + k / 10) for m in ("thor", "m2_only", "thor2", "vit")}
+            _job(tmp_path, 10 * num + k, seed, ablation=abl, accuracy=acc)
+    t = build_table(collect(tmp_path))
+    v = paper_view(t)
+    assert v is not None and v.title.startswith("Table II layout")
+    # the paper's order: Warehouse before Lounge, none / low / high, then All; M2 only is not a column
+    assert [label for label, _ in v.rows] == ["Warehouse None", "Warehouse Low", "Warehouse High", "Lounge None",
+                                              "Lounge Low", "Lounge High", "All"]
+    assert v.columns[:3] == ("THOR", "THOR2", "ViT") and not any(c.startswith("M2 only") for c in v.columns)
+    assert dict(v.rows)["Warehouse None"][:2] == ("60.0 ± 7.1", "80.0 ± 7.1")   # warehouse,none = base + 0.05
+    md = to_markdown(t)
+    assert max(len(line) for line in md.splitlines()) <= 100       # 13 method columns, split over tables
+    assert md.index("Table II layout") < md.index("Every method on every other condition")
+    assert _row(md, "category: food", "27.5 ± 3.5", "32.5 ± 3.5")  # M2 only in the detail table
+    assert "environment × occlusion" not in md.split("Every method on every other condition")[1].split("**")[1]
+    assert "note demo: reduced data" in md
+    assert "models of seed 1: 35 of 36 converged, 1 not_converged (m1/top/L6)" in md
+    tex = to_latex(t)
+    assert r"\multirow{3}{*}{Warehouse} & None & 60.0 $\pm$ 7.1" in tex and r"\multicolumn{2}{c|}{All}" in tex
+    csv_text = write_table(t, tmp_path / "out")["csv"]
+    long = Path(csv_text).read_text().splitlines()
+    assert "M2 only,environment,occlusion=lounge,high" not in long  # csv quoting keeps the condition one field
+    assert any(line.startswith('M2 only,"environment,occlusion=lounge,high",') for line in long)
+
+
+def test_table_i_layout_for_ocid_cameras(tmp_path):
+    for num, seed in ((0, 1), (1, 2)):
+        acc = {m: {"All": 0.5 + num / 10, "camera=top": 0.4 + num / 10, "camera=bottom": 0.6 + num / 10}
+               for m in ("thor", "m2_only", "thor2")}
+        _job(tmp_path, num, seed, accuracy=acc, shape_groups={})
+    t = build_table(collect(tmp_path))
+    v = paper_view(t)
+    assert v.title.startswith("Table I layout") and v.columns == ("Lower camera", "Upper camera")
+    assert [label for label, _ in v.rows] == ["THOR", "THOR2"]
+    assert dict(v.rows)["THOR2"] == ("65.0 ± 7.1", "45.0 ± 7.1")
+    md = to_markdown(t)
+    assert _row(md, "All", "55.0 ± 7.1", "55.0 ± 7.1", "55.0 ± 7.1")   # All and M2 only: the detail table
+
+
+def test_mcnemar_per_seed_on_all_objects_and_the_same_shape_groups(tmp_path):
+    groups = {"same_shape_groups": {"accuracy": 0.5, "n": 3, "correct": 1, "classes": ["can_blue", "can_red"]}}
+    for num, seed in ((0, 1), (1, 2)):
+        job = _job(tmp_path, num, seed, shape_groups={m: groups for m in ("thor", "m2_only", "thor2")})
+        _predictions(job, {"thor": [False, False, True, False], "m2_only": [True, True, True, False],
+                           "thor2": [True, True, True, True]})
+    t = build_table(collect(tmp_path))
+    tests = {(pair, subset): cells for pair, subset, cells in t.mcnemar}
+    assert tests[("THOR vs THOR2", "all objects")][1] == (pytest.approx(0.25), 0, 3)       # 2 * 0.5^3
+    assert tests[("THOR vs THOR2", "same-shape groups")][2] == (pytest.approx(0.5), 0, 2)
+    assert tests[("M2 only vs THOR2", "all objects")][1] == (pytest.approx(1.0), 0, 1)
+    md = to_markdown(t)
+    assert _row(md, "THOR vs THOR2, all objects", "p=0.25 (0/3)", "p=0.25 (0/3)")

@@ -60,6 +60,8 @@ class Table:
     #: per row, per column: the pooled 95 % bootstrap interval (lo, hi) or None (:func:`pooled_intervals`)
     intervals: tuple[tuple[tuple[float, float] | None, ...], ...] = ()
     resamples: int = 0
+    #: exact McNemar tests per seed (:func:`mcnemar_tests`): (comparison, objects, {seed: (p, a_only, b_only)})
+    mcnemar: tuple[tuple[str, str, Mapping[int, tuple[float, int, int]]], ...] = ()
 
 
 def collect(sweep_dir: str | Path) -> list[Run]:
@@ -168,8 +170,66 @@ def build_table(runs: Sequence[Run]) -> Table:
                                      key=lambda m: (_METHOD_ORDER.index(m) if m in _METHOD_ORDER else 99, m))]
     intervals, notes = pooled_intervals(done, row_keys, order, resamples=POOLED_RESAMPLES, seed=POOLED_SEED)
     footer += notes
+    footer += _convergence_notes(done)
+    footer = [f"note {n}" for n in sorted({str(n) for r in done for n in (r.summary.get("experiment_notes") or [])})
+              ] + footer
     experiment = str(done[0].summary.get("experiment"))
-    return Table(experiment, tuple(order), tuple(rows), tuple(all_seeds), tuple(footer), intervals, POOLED_RESAMPLES)
+    return Table(experiment, tuple(order), tuple(rows), tuple(all_seeds), tuple(footer), intervals, POOLED_RESAMPLES,
+                 mcnemar_tests(done))
+
+
+def _convergence_notes(runs: Sequence[Run]) -> list[str]:
+    """One footer line per trained library (seed): how many of its models converged and which did not."""
+    seen: dict[str, tuple[int | None, Mapping[str, Any]]] = {}
+    for r in runs:
+        tr = (r.summary.get("train") or {})
+        conv = tr.get("convergence")
+        lib = str((r.summary.get("library") or {}).get("dir"))
+        if conv and lib not in seen:
+            seen[lib] = (r.seed, conv)
+    out = []
+    for seed, conv in sorted(seen.values(), key=lambda sc: (sc[0] is None, sc[0] or 0)):
+        n, k, u = conv.get("n_models", 0), conv.get("n_not_converged", 0), conv.get("n_unknown", 0)
+        names = [b["model"] for b in conv.get("not_converged") or []]
+        out.append(f"models of seed {seed}: {n - k - u} of {n} converged, {k} not_converged"
+                   + (f" ({', '.join(names)})" if names else "") + (f", {u} without figures" if u else ""))
+    return out
+
+
+#: the McNemar comparisons of :func:`mcnemar_tests` (the paper's: THOR2 against each of the others)
+MCNEMAR_PAIRS = (("thor", "thor2"), ("m2_only", "thor2"), ("vit", "thor2"))
+
+
+def mcnemar_tests(runs: Sequence[Run]) -> tuple[tuple[str, str, Mapping[int, tuple[float, int, int]]], ...]:
+    """Exact McNemar tests (:func:`thor2exp.eval.metrics.mcnemar_exact`) of THOR2 against THOR, M2 only and the ViT,
+    per seed, on all objects and on the same-shape groups' objects, from the runs of the paper's ablation
+    (``thor2``: every method) and their ``06_eval/predictions.csv``. Empty when there are none."""
+    import numpy as np
+
+    from .eval.metrics import mcnemar_exact
+
+    out: dict[tuple[str, str], dict[int, tuple[float, int, int]]] = {}
+    for r in sorted((r for r in runs if r.ablation == "thor2" and r.seed is not None), key=lambda r: r.seed):
+        pred = _predictions(r.folder)
+        if pred is None:
+            continue
+        header, rows = pred
+        groups = (r.summary.get("shape_groups") or {}).get("thor2") or {}
+        same = set((groups.get("same_shape_groups") or {}).get("classes") or [])
+        subsets = [("all objects", [True] * len(rows))]
+        if same:
+            subsets.append(("same-shape groups", [row["true_class"] in same for row in rows]))
+        for a, b in MCNEMAR_PAIRS:
+            if f"{a}_label" not in header or f"{b}_label" not in header:
+                continue
+            ca = np.array([row[f"{a}_label"] == row["true_class"] for row in rows], dtype=bool)
+            cb = np.array([row[f"{b}_label"] == row["true_class"] for row in rows], dtype=bool)
+            for name, mask in subsets:
+                m = np.asarray(mask, dtype=bool)
+                res = mcnemar_exact(ca[m], cb[m])
+                out.setdefault((f"{METHOD_NAMES[a]} vs {METHOD_NAMES[b]}", name), {})[int(r.seed)] = (
+                    float(res["p_value"]), int(res["a_only_correct"]), int(res["b_only_correct"]))
+    return tuple((pair, subset, cells) for (pair, subset), cells in out.items())
 
 
 #: resamples and seed of the pooled bootstrap (fixed: the same sweep gives the same table)
@@ -279,27 +339,200 @@ def _cell(mean, std, n) -> str:
     return f"{100 * mean:.1f}" if std is None else f"{100 * mean:.1f} ± {100 * std:.1f}"
 
 
-def to_markdown(t: Table) -> str:
-    lines = ["| method | " + " | ".join(t.columns) + " |", "|---|" + "---|" * len(t.columns)]
-    for label, cells in t.rows:
-        lines.append(f"| {label} | " + " | ".join(_cell(*c) for c in cells) + " |")
-    lines.append("")
-    lines.append(f"Accuracy (%), mean ± std over seeds {list(t.seeds)} (experiment {t.experiment}).")
-    if any(c is not None for row in t.intervals for c in row):
-        lines += ["", "| method | " + " | ".join(t.columns) + " |", "|---|" + "---|" * len(t.columns)]
-        for (label, _), row in zip(t.rows, t.intervals):
-            lines.append(f"| {label} | " + " | ".join(_interval(c) for c in row) + " |")
-        lines += ["", f"95 % bootstrap interval (%) pooled over seeds {list(t.seeds)}: {t.resamples} resamples of the "
-                      f"objects, each counted with its correctness averaged over the seeds."]
-    lines += [f"- {f}" for f in t.footer]
-    return "\n".join(lines) + "\n"
-
-
 def _interval(c: tuple[float, float] | None) -> str:
     return "–" if c is None else f"[{100 * c[0]:.1f}, {100 * c[1]:.1f}]"
 
 
+# ---- views: the paper's layout first, every other figure in narrow tables -----------------------------------------
+
+#: the paper's row orders (Table II: environment, then occlusion none / low / high; Table I: lower / upper camera)
+_ENV_ORDER = ("warehouse", "lounge")
+_OCC_ORDER = ("none", "low", "high", "1", "2", "3")
+_CAMERA_NAMES = {"bottom": "Lower camera", "lower": "Lower camera", "top": "Upper camera", "upper": "Upper camera"}
+#: the line width the printed tables keep to (columns are split over several tables beyond it)
+LINE_WIDTH = 100
+
+
+@dataclass(frozen=True)
+class View:
+    """One printed table: a corner label, column labels, rows of formatted cells, an optional group per row
+    (Table II's environment, for LaTeX's multirow) and a caption."""
+
+    title: str
+    corner: str
+    columns: tuple[str, ...]
+    rows: tuple[tuple[str, tuple[str, ...]], ...]
+    caption: str = ""
+    groups: tuple[str | None, ...] = ()
+
+
+def _paper_kind(t: Table) -> str | None:
+    if any(c.startswith("environment,occlusion=") for c in t.columns):
+        return "table2"
+    if any(c.startswith("camera=") for c in t.columns):
+        return "table1"
+    return None
+
+
+def _paper_methods(t: Table) -> list[int]:
+    """Indices of the rows the paper's tables show: every method row but M2 only (it goes to the detail table)."""
+    return [i for i, (label, _) in enumerate(t.rows) if not label.startswith(METHOD_NAMES["m2_only"])]
+
+
+def _order_key(order: Sequence[str], v: str) -> tuple[int, str]:
+    return (order.index(v) if v in order else len(order), v)
+
+
+def paper_columns(t: Table) -> list[tuple[str, str]]:
+    """(condition column, paper row label) of the paper's layout, in the paper's order: Table II's environment ×
+    occlusion rows then All; Table I's lower / upper camera. Empty when the sweep has neither."""
+    kind = _paper_kind(t)
+    if kind == "table2":
+        cells = [c.split("=", 1)[1].split(",") for c in t.columns if c.startswith("environment,occlusion=")]
+        cells.sort(key=lambda eo: (_order_key(_ENV_ORDER, eo[0]), _order_key(_OCC_ORDER, eo[1])))
+        out = [(f"environment,occlusion={e},{o}", f"{e.title()} {o.title()}") for e, o in cells]
+        return out + ([("All", "All")] if "All" in t.columns else [])
+    if kind == "table1":
+        cams = sorted((c.split("=", 1)[1] for c in t.columns if c.startswith("camera=")),
+                      key=lambda v: _order_key(("bottom", "lower", "top", "upper"), v))
+        return [(f"camera={v}", _CAMERA_NAMES.get(v, f"{v} camera")) for v in cams]
+    return []
+
+
+def paper_view(t: Table) -> View | None:
+    """The paper's table for the sweep's dataset: Table II (rows environment × occlusion, then All; columns the
+    methods) for UW-IS-style scenes, Table I (rows the methods; columns lower / upper camera) for OCID; None when
+    the conditions are neither."""
+    kind, cols = _paper_kind(t), paper_columns(t)
+    if kind is None or not cols:
+        return None
+    idx = {c: i for i, c in enumerate(t.columns)}
+    methods = _paper_methods(t)
+    seeds = f"mean ± std over seeds {list(t.seeds)}" if len(t.seeds) > 1 else f"seed {list(t.seeds)}"
+    if kind == "table2":
+        rows = tuple((label, tuple(_cell(*t.rows[m][1][idx[c]]) for m in methods)) for c, label in cols)
+        groups = tuple(label.split(" ")[0] if c != "All" else None for c, label in cols)
+        return View(f"Table II layout: accuracy (%) per environment and occlusion, {seeds}", "Env. / occlusion",
+                    tuple(t.rows[m][0] for m in methods), rows,
+                    f"Accuracy (%), {seeds} (experiment {t.experiment}); M2 only and every other condition: the "
+                    f"detail table below.", groups)
+    rows = tuple((t.rows[m][0], tuple(_cell(*t.rows[m][1][idx[c]]) for c, _ in cols)) for m in methods)
+    return View(f"Table I layout: accuracy (%) per camera, {seeds}", "Method", tuple(label for _, label in cols),
+                rows, f"Accuracy (%), {seeds} (experiment {t.experiment}); M2 only and every other condition: the "
+                      f"detail table below.")
+
+
+def _condition_label(col: str) -> str:
+    if col == "same-shape groups":
+        return "same-shape groups (pooled)"
+    if col.startswith("shape:"):
+        return f"  shape group {col[6:]}"
+    if "=" in col:
+        keys, values = col.split("=", 1)
+        return f"{keys.replace(',', ' × ')}: {values.replace(',', ' / ')}"
+    return col
+
+
+def _detail_columns(t: Table) -> list[str]:
+    shown = {c for c, _ in paper_columns(t)} - {"All"}
+    return [c for c in t.columns if c not in shown]
+
+
+def detail_view(t: Table) -> View:
+    """Every method (M2 only included) on All, the same-shape groups and every condition the paper's table does
+    not show, transposed (rows = conditions, columns = methods) so that it stays narrow."""
+    idx = {c: i for i, c in enumerate(t.columns)}
+    cols = _detail_columns(t)
+    rows = tuple((_condition_label(c), tuple(_cell(*cells[idx[c]]) for _, cells in t.rows)) for c in cols)
+    return View("Every method on every other condition: accuracy (%), mean ± std over seeds", "Condition",
+                tuple(label for label, _ in t.rows), rows)
+
+
+def interval_view(t: Table) -> View | None:
+    """The pooled 95 % bootstrap intervals (:func:`pooled_intervals`) of every method on All, the paper's rows and
+    the same-shape groups, transposed like :func:`detail_view`. None when no row has one."""
+    if not any(c is not None for row in t.intervals for c in row):
+        return None
+    idx = {c: i for i, c in enumerate(t.columns)}
+    paper = {c: label for c, label in paper_columns(t) if c != "All"}
+    cols = [c for c in ("All", "same-shape groups") if c in idx] + list(paper)
+    rows = tuple((paper.get(c) or _condition_label(c), tuple(_interval(ivs[idx[c]]) for ivs in t.intervals))
+                 for c in cols)
+    return View(f"95 % bootstrap interval (%) pooled over seeds {list(t.seeds)}", "Condition",
+                tuple(label for label, _ in t.rows), rows,
+                f"{t.resamples} resamples of the objects, each counted with its correctness averaged over the seeds; "
+                f"every interval of every condition is in table.csv.")
+
+
+def _chunks(view: View, width: int) -> list[tuple[int, int]]:
+    """Column ranges [a, b) of ``view`` such that each printed table fits in ``width`` characters."""
+    lw = max([len(view.corner)] + [len(r[0]) for r in view.rows])
+    ws = [max([len(c)] + [len(r[1][i]) for r in view.rows]) for i, c in enumerate(view.columns)]
+    out, a, used = [], 0, lw + 4
+    for i, w in enumerate(ws):
+        if i > a and used + w + 3 > width:
+            out.append((a, i))
+            a, used = i, lw + 4
+        used += w + 3
+    out.append((a, len(ws)))
+    return out
+
+
+def render_view(view: View, width: int = LINE_WIDTH) -> str:
+    """``view`` as aligned markdown, its columns split over several tables when one would exceed ``width``."""
+    lw = max([len(view.corner)] + [len(r[0]) for r in view.rows])
+    ws = [max([len(c)] + [len(r[1][i]) for r in view.rows]) for i, c in enumerate(view.columns)]
+    lines = [f"**{view.title}**", ""]
+    for a, b in _chunks(view, width):
+        lines.append("| " + view.corner.ljust(lw) + " | " + " | ".join(view.columns[i].rjust(ws[i])
+                                                                       for i in range(a, b)) + " |")
+        lines.append("|" + "-" * (lw + 2) + "|" + "|".join("-" * (ws[i] + 1) + ":" for i in range(a, b)) + "|")
+        for label, cells in view.rows:
+            lines.append("| " + label.ljust(lw) + " | " + " | ".join(cells[i].rjust(ws[i]) for i in range(a, b))
+                         + " |")
+        lines.append("")
+    if view.caption:
+        import textwrap
+
+        lines += textwrap.wrap(view.caption, width) + [""]
+    return "\n".join(lines)
+
+
+def mcnemar_view(t: Table) -> View | None:
+    """The exact McNemar tests of :func:`mcnemar_tests`: rows = comparison × objects, columns = seeds, cells
+    ``p (a only / b only)`` with the counts of objects only the first / only the second method got right."""
+    if not t.mcnemar:
+        return None
+    seeds = sorted({s for _, _, cells in t.mcnemar for s in cells})
+    rows = tuple((f"{pair}, {subset}", tuple(
+        (lambda c: "–" if c is None else f"p={c[0]:.2g} ({c[1]}/{c[2]})")(cells.get(s)) for s in seeds))
+        for pair, subset, cells in t.mcnemar)
+    return View("Exact McNemar tests per seed: p (objects only the first / only the second got right)",
+                "Comparison", tuple(f"seed {s}" for s in seeds), rows)
+
+
+def views(t: Table) -> list[View]:
+    """The printed tables in order: the paper's layout (when the dataset has one), the detail table, the pooled
+    intervals, the McNemar tests."""
+    return [v for v in (paper_view(t), detail_view(t), interval_view(t), mcnemar_view(t)) if v is not None]
+
+
+def to_markdown(t: Table, width: int = LINE_WIDTH) -> str:
+    """Every view (:func:`views`) as aligned markdown within ``width`` characters, then the footer."""
+    import textwrap
+
+    parts = [render_view(v, width) for v in views(t)]
+    if not paper_view(t):
+        parts.insert(0, textwrap.fill(f"(no paper layout: the conditions have neither environment × occlusion nor "
+                                      f"camera; experiment {t.experiment}, seeds {list(t.seeds)})", width) + "\n")
+
+    return "\n".join(parts) + "".join(textwrap.fill(f, width, initial_indent="- ", subsequent_indent="  ",
+                                                    break_on_hyphens=False, break_long_words=True) + "\n"
+                                      for f in t.footer)
+
+
 def to_csv(t: Table) -> str:
+    """Long form: one line per (method, condition) with mean, std, seeds and the pooled interval."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["method", "condition", "mean", "std", "n_seeds", "pooled_ci95_lo", "pooled_ci95_hi"])
@@ -317,44 +550,73 @@ def _tex(s: str) -> str:
     return s
 
 
+def _tex_cell(s: str) -> str:
+    return _tex(s).replace("±", r"$\pm$").replace("–", "--").replace("×", r"$\times$")
+
+
+def _view_latex(v: View) -> list[str]:
+    lines = [f"% {_tex(v.title)}"]
+    if v.groups:  # Table II: the environment as a multirow group, the occlusion level in the second column
+        lines += [r"\begin{tabular}{@{}ll|" + "c" * len(v.columns) + "@{}}", r"\toprule",
+                  r"Env. & Occlusion & " + " & ".join(_tex_cell(c) for c in v.columns) + r" \\", r"\midrule"]
+        prev = None
+        for (label, cells), g in zip(v.rows, v.groups):
+            if g is None:
+                lines += [r"\midrule", r"\multicolumn{2}{c|}{" + _tex(label) + "} & "
+                          + " & ".join(_tex_cell(c) for c in cells) + r" \\"]
+                continue
+            n = sum(1 for x in v.groups if x == g)
+            if prev is not None and g != prev:
+                lines.append(r"\midrule")
+            head = (r"\multirow{" + str(n) + "}{*}{" + _tex(g) + "}") if g != prev else ""
+            lines.append(f"{head} & {_tex(label[len(g) + 1:])} & " + " & ".join(_tex_cell(c) for c in cells)
+                         + r" \\")
+            prev = g
+    else:
+        lines += [r"\begin{tabular}{@{}l|" + "c" * len(v.columns) + "@{}}", r"\toprule",
+                  _tex_cell(v.corner) + " & " + " & ".join(_tex_cell(c) for c in v.columns) + r" \\", r"\midrule"]
+        lines += [_tex_cell(label.strip()) + " & " + " & ".join(_tex_cell(c) for c in cells) + r" \\"
+                  for label, cells in v.rows]
+    return lines + [r"\bottomrule", r"\end{tabular}"]
+
+
 def to_latex(t: Table) -> str:
-    lines = [r"\begin{tabular}{l" + "c" * len(t.columns) + "}", r"\toprule",
-             "Method & " + " & ".join(_tex(c) for c in t.columns) + r" \\", r"\midrule"]
-    for label, cells in t.rows:
-        lines.append(_tex(label) + " & " + " & ".join(_cell(*c).replace("±", r"$\pm$").replace("–", "--")
-                                                      for c in cells) + r" \\")
-    lines += [r"\bottomrule", r"\end{tabular}"]
-    if any(c is not None for row in t.intervals for c in row):
-        lines += ["", r"% 95 % bootstrap interval pooled over seeds (objects resampled)",
-                  r"\begin{tabular}{l" + "c" * len(t.columns) + "}", r"\toprule",
-                  "Method & " + " & ".join(_tex(c) for c in t.columns) + r" \\", r"\midrule"]
-        for (label, _), row in zip(t.rows, t.intervals):
-            lines.append(_tex(label) + " & " + " & ".join(_interval(c).replace("–", "--") for c in row) + r" \\")
-        lines += [r"\bottomrule", r"\end{tabular}"]
-    return "\n".join(lines) + "\n"
+    """booktabs tables of every view (Table II with the environment as a multirow group; needs ``multirow``)."""
+    out: list[str] = []
+    for v in views(t):
+        out += _view_latex(v) + [""]
+    return "\n".join(out)
 
 
 def plot_bars(t: Table, path: Path) -> Path:
+    """The paper's rows only (Table II's environment × occlusion + All, or Table I's cameras; All alone when the
+    dataset has neither), grouped by method, with ± std error bars."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    cols = list(t.columns)
-    x = np.arange(len(cols))
-    width = 0.8 / max(1, len(t.rows))
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(cols) * max(1, len(t.rows)) / 2), 4.0), dpi=100)
-    for i, (label, cells) in enumerate(t.rows):
+    cols = paper_columns(t) or [("All", "All")]
+    idx = {c: i for i, c in enumerate(t.columns)}
+    methods = _paper_methods(t) or list(range(len(t.rows)))
+    x = np.arange(len(methods))
+    width = 0.8 / max(1, len(cols))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(methods) * max(1, len(cols)) / 3), 4.0), dpi=100)
+    cmap = plt.get_cmap("tab10")
+    for j, (c, label) in enumerate(cols):
+        cells = [t.rows[m][1][idx[c]] if c in idx else (None, None, 0) for m in methods]
         means = [np.nan if m is None else 100 * m for m, _, _ in cells]
         errs = [0.0 if s is None else 100 * s for _, s, _ in cells]
-        ax.bar(x + (i - (len(t.rows) - 1) / 2) * width, means, width, yerr=errs, capsize=3, label=label)
+        ax.bar(x + (j - (len(cols) - 1) / 2) * width, means, width, yerr=errs, capsize=2, label=label,
+               color="0.35" if c == "All" else cmap(j % 10))
     ax.set_xticks(x)
-    ax.set_xticklabels(cols, rotation=45, ha="right", fontsize=8)
+    ax.set_xticklabels([t.rows[m][0] for m in methods], fontsize=9)
     ax.set_ylabel("accuracy (%)")
     ax.set_ylim(0, 100)
-    ax.set_title(f"{t.experiment}: mean ± std over seeds {list(t.seeds)}")
-    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_title(f"{t.experiment}: mean ± std over seeds {list(t.seeds)}", fontsize=10)
+    ax.legend(fontsize=7, ncol=min(4, len(cols)))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.png")

@@ -35,7 +35,8 @@ __all__ = ["run_pipeline", "shape_group_accuracy", "flatten_accuracy"]
 
 _KEYS = ("experiment", "seed", "data_root", "cache_dir", "workers", "progress", "render_job", "contact", "render",
          "colornet", "descriptor", "dataset", "model", "trainer", "logger", "split", "train", "train_stage", "eval",
-         "rules", "expect_weights", "eval_stage", "ablation", "paths", "hydra", "vit")
+         "rules", "expect_weights", "eval_stage", "ablation", "paths", "hydra", "vit", "bn_statistics",
+         "experiment_notes")
 _TRAIN_STAGE_KEYS = ("family", "view_set", "layers", "batch_size", "num_workers", "group", "checkpoint_every_n_epochs",
                      "jobs")
 _EVAL_STAGE_KEYS = ("batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method")
@@ -141,6 +142,9 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     timings: dict[str, float] = {}
     skipped: list[str] = []
 
+    for note in c.get("experiment_notes") or []:
+        print(f"thor2-run [{c['experiment']}]: NOTE: {note}", flush=True)
+
     def stage(name: str, fn, sub_cfg: Mapping[str, Any]) -> dict[str, Any]:
         print(f"\n=== thor2-run [{c['experiment']} seed={seed} ablation={c['ablation']}]: {name} ===", flush=True)
         t0 = time.perf_counter()
@@ -209,6 +213,8 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                 "progress": False, "expect_weights": c.get("expect_weights"), "ablation": c.get("ablation")}
     if vit is not None:  # only then: an evaluation without the ViT keeps its key
         eval_cfg.update(vit=vit["model_dir"], vit_batch_size=int(vit_cfg.get("eval_batch_size", 64)))
+    if c.get("bn_statistics", "trained") != "trained":  # only then: the default evaluation keeps its key
+        eval_cfg["bn_statistics"] = c["bn_statistics"]
     eval_key = stable_hash("eval-v1", lib_key, seed, {k: v for k, v in eval_cfg.items()
                                                         if k not in ("progress", "prepare_workers", "library",
                                                                      "cache_dir")}, length=12)
@@ -234,9 +240,14 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         "dataset": {"target": dataset.get("_target_"), "root": str(dataset.get("root"))},
         "class_names": metrics["class_names"], "keys": metrics.get("keys"),
         "library": {"key": lib_key, "dir": str(library_dir)}, "eval": {"key": eval_key, "dir": str(eval_dir)},
+        "train": {"convergence": train.get("convergence"), "models": train.get("models"),
+                  "learning_curves": train.get("learning_curves"),
+                  "recipe": {"train": c.get("train"), "batch_size": ts["batch_size"]}},
+        "experiment_notes": list(c.get("experiment_notes") or []),
         "accuracy": flatten_accuracy(metrics),
         "shape_groups": shape_group_accuracy(metrics, groups) if groups else {},
         "counts": metrics["counts"],
+        "mcnemar": metrics.get("mcnemar") or {},
         "vit": None if vit is None else {"key": vit["key"], "dir": vit["model_dir"], "trained": vit.get("trained"),
                                          "val_acc": (vit.get("metrics") or {}).get("val/acc")},
         "notes": [f"{m}: {info['note']}" for m, info in sorted((metrics.get("external") or {}).items())
@@ -259,6 +270,14 @@ def _pct(x: Any) -> str:
 
 def _report(s: Mapping[str, Any], run_dir: Path) -> str:
     lines = ["", f"=== thor2-run summary: experiment={s['experiment']} seed={s['seed']} ablation={s['ablation']} ===",
+             *[f"NOTE               {n}" for n in s.get("experiment_notes") or []]]
+    conv = (s.get("train") or {}).get("convergence") or {}
+    if conv:
+        k, n, u = conv.get("n_not_converged", 0), conv.get("n_models", 0), conv.get("n_unknown", 0)
+        lines.append(f"models             {n - k - u} of {n} converged, {k} not_converged"
+                     + (f", {u} without convergence figures" if u else "")
+                     + (": " + ", ".join(b["model"] for b in conv.get("not_converged", [])) if k else ""))
+    lines += [
              f"objects evaluated  {s['counts']['evaluated']} (excluded {s['counts']['excluded']})",
              f"descriptors        training {s['descriptors']['training']}, scenes {s['descriptors']['scenes']}"]
     for m, row in s["accuracy"].items():

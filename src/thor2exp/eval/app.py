@@ -35,13 +35,13 @@ __all__ = ["run_eval"]
 
 _APP_KEYS = ("paths", "dataset", "descriptor", "colornet", "hydra", "library", "cache_dir", "eval", "rules", "prepare",
              "prepare_workers", "batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method",
-             "progress", "expect_weights", "ablation", "vit", "vit_batch_size")
+             "progress", "expect_weights", "ablation", "vit", "vit_batch_size", "bn_statistics")
 
 
-def _load_library(path: str | Path):
+def _load_library(path: str | Path, bn_statistics: str = "trained"):
     from ..models.library import ModelLibrary
 
-    return ModelLibrary.load(resolve_library_dir(path))
+    return ModelLibrary.load(resolve_library_dir(path), bn_statistics=bn_statistics)
 
 
 def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
@@ -61,7 +61,7 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    lib = _load_library(c["library"])
+    lib = _load_library(c["library"], str(c.get("bn_statistics") or "trained"))
     predictor = LibraryPredictor(lib)
     for f in params.families:
         predictor.per_layer_dim(f)  # the library must hold the family (error names it)
@@ -123,6 +123,7 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     res.metrics["keys"] = keys
     res.metrics["library"] = str(lib.root)
     res.metrics["cache"] = eval_where
+    res.metrics["bn_statistics"] = str(c.get("bn_statistics") or "trained")
     reader = dm.stage().reader() if c.get("figures", True) and int(c.get("scenes_per_condition", 2)) > 0 else None
     frames = None
     if reader is not None:

@@ -28,6 +28,7 @@ from ..config import to_plain
 from ..errors import ConfigError, Thor2Error, require_keys
 from ..runinfo import atomic_write_text, git_commit, write_run_info
 from .data import FAMILIES, LibraryData, library_data, with_nonfinite_count
+from .curves import convergence_table, format_not_converged, plot_learning_curves
 from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model
 from .mlp import MLPParams
 from .training import LibraryModule, TrainParams
@@ -190,12 +191,16 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
     out = []
     if trainer.is_global_zero:
         commit = git_commit()
+        t_conv = time.perf_counter()
+        reports = _convergence(module, data, layers, int(c["batch_size"]))
+        conv_seconds = time.perf_counter() - t_conv
         for i, v in enumerate(layers):
             m = module.group.models[i]
             final = {f"{split}/{what}": metrics.get(f"{split}/{what}/L{v}")
                      for split in ("train", "val") for what in ("loss", "acc")}
             if train_cfg.weights == "best":
                 final.update({"best_val/acc": module.best_acc[i], "best_epoch": module.best_epoch[i]})
+            conv, bn_stats = reports[i]
             info = {"family": family, "view_set": view_set, "layers": v, "descriptor": data.kind,
                     "architecture": m.architecture(), "class_names": list(data.class_names),
                     "input_dim": m.input_dim, "per_layer_dim": data.per_layer_dim, "max_layers": data.max_layers,
@@ -204,9 +209,15 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
                     "train": train_cfg.to_dict(), "batch_size": int(c["batch_size"]), "epochs": trainer.current_epoch,
                     "weights": train_cfg.weights, "git": commit, "metrics": final, "resumed": resume,
                     "trained_with": list(layers), "seconds": round(seconds, 3), "nonfinite_replaced": data.nonfinite,
-                    "samples": {"train": len(data.datamodule.train_set), "val": len(data.datamodule.val_set)}}
-            save_model(model_dir(lib_dir, family, view_set, v), module.final_state(v), info)
-            out.append({"family": family, "view_set": view_set, "layers": v, "metrics": final})
+                    "samples": {"train": len(data.datamodule.train_set), "val": len(data.datamodule.val_set)},
+                    "convergence": conv, "history": module.history[i],
+                    "steps": int(trainer.global_step)}
+            save_model(model_dir(lib_dir, family, view_set, v), module.final_state(v), info,
+                       bn_recalibrated=bn_stats)
+            out.append({"family": family, "view_set": view_set, "layers": v, "metrics": final,
+                        "convergence": conv, "history": module.history[i]})
+        print(_group_line(family, view_set, name, out[-len(layers):], seconds, int(trainer.global_step),
+                          conv_seconds), flush=True)
         ckpt.unlink(missing_ok=True)
         for d in (work, work.parent):
             try:
@@ -219,14 +230,78 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
     return out
 
 
-def _group_cost(data: LibraryData, layers: Sequence[int]) -> int:
-    """Multiply-adds of one epoch of the first Dense layers (the bulk of the work): samples x inputs x 512."""
-    return len(data.datamodule.train_set) * sum(layers) * data.per_layer_dim
+def _row_reader(dataset, d: int):
+    """``rows(positions) -> (x[:, :d], y)`` over a DescriptorDataset; the whole X_Lmax is gathered once when it
+    fits in 512 MB (small libraries), else per call."""
+    import numpy as np
+    import torch
+
+    n, dim = len(dataset), int(dataset.dim)
+    if n * dim * 4 <= 512 * 2 ** 20:
+        x_all, y_all = dataset.__getitems__(np.arange(n))
+        return lambda pos: (x_all[torch.as_tensor(pos)][:, :d], y_all[torch.as_tensor(pos)])
+
+    def rows(pos):
+        x, y = dataset.__getitems__(pos)
+        return x[:, :d].contiguous(), y
+
+    return rows
+
+
+def _convergence(module: LibraryModule, data: LibraryData, layers: Sequence[int], batch_size: int):
+    """(report, recalibrated BN statistics) of every model of a trained group (:mod:`thor2exp.models.convergence`),
+    on the last-epoch weights (the weights="best" export is a snapshot of an earlier epoch; its report is of the
+    last epoch too, said in docs/models.md)."""
+    from .convergence import convergence_report
+
+    dm = data.datamodule
+    out = []
+    for i, v in enumerate(layers):
+        d = int(v) * data.per_layer_dim
+        tr, va = _row_reader(dm.train_set, d), _row_reader(dm.val_set, d)
+        out.append(convergence_report(module.group.models[i], (tr, len(dm.train_set)), (va, len(dm.val_set)),
+                                      batch_size=batch_size))
+    return out
+
+
+def _group_line(family: str, view_set: str, name: str, trained: Sequence[Mapping[str, Any]], seconds: float,
+                steps: int, conv_seconds: float) -> str:
+    """One summary line per trained group: eval-mode val accuracy per model, the convergence verdict."""
+    accs = " ".join(f"L{t['layers']} {_pct(t['convergence']['accuracy']['val']['eval'])}" for t in trained)
+    bad = [f"L{t['layers']}" for t in trained if t["convergence"]["not_converged"]]
+    ms = 1000.0 * seconds / max(steps, 1)
+    return (f"thor2-train: {family}/{view_set} {name}: {steps} steps in {seconds:.0f} s ({ms:.1f} ms/step); "
+            f"val acc (eval mode) {accs}; " + (f"NOT CONVERGED: {', '.join(bad)}" if bad else "all converged")
+            + f" (check {conv_seconds:.1f} s)")
+
+
+def _pct(x: Any) -> str:
+    return "n/a" if x is None else f"{100 * float(x):.1f}%"
+
+
+def _plan(jobs: Sequence[tuple[LibraryData, list[int], list[int]]], group: bool,
+          n_jobs: int) -> list[tuple[LibraryData, list[int]]]:
+    """The training units (data, layer counts) in submission order. ``group``: a (family, view set)'s models train
+    side by side, split into sub-groups when ``n_jobs`` > 1 so that the processes finish together
+    (:func:`thor2exp.models.schedule.plan_units`); otherwise one unit per model."""
+    from .schedule import plan_units
+
+    todo = [(data, t) for data, _, t in jobs if t]
+    if not group:
+        todo = [(data, [v]) for data, t in todo for v in t]
+    if n_jobs <= 1:
+        return [(data, list(t)) for data, t in todo]
+    groups = [(len(data.datamodule.train_set), data.per_layer_dim, t) for data, t in todo]
+    return [(todo[g][0], layers) for g, layers in (plan_units(groups, n_jobs) if group else
+                                                    plan_units(groups, n_jobs, max_splits=0))]
 
 
 def _train_worker(family: str, view_set: str, layers: list[int], c: Mapping[str, Any], run_dir: str,
                   lib_dir: str) -> list[dict[str, Any]]:
     """One group in a pool worker: reload the (already prepared) data, train, write the model folders."""
+    from .runtime import keep_freed_memory
+
+    keep_freed_memory()
     dataset = dict(c["dataset"])
     data = library_data(family, view_set, dataset["root"], c["cache_dir"], descriptor=c.get("descriptor"),
                         colornet=c.get("colornet"), split=c.get("split"), batch_size=int(c.get("batch_size", 32)),
@@ -236,7 +311,8 @@ def _train_worker(family: str, view_set: str, layers: list[int], c: Mapping[str,
 
 def _train_parallel(work: list[tuple[LibraryData, list[int]]], c: Mapping[str, Any], run_dir: Path, lib_dir: Path,
                     bar, n_jobs: int) -> list[list[dict[str, Any]]]:
-    """Train the groups of ``work`` in ``n_jobs`` spawned processes, the largest first; results in ``work``'s order.
+    """Train the units of ``work`` in ``n_jobs`` spawned processes, in ``work``'s order (the plan's: largest first,
+    :mod:`thor2exp.models.schedule`); results in ``work``'s order.
 
     Every group seeds itself (``seed_everything``, its models' own generators, its loader's shuffle generator), so
     its weights are byte-identical to a sequential run (tested). A SIGINT / SIGTERM reaches the workers through
@@ -244,7 +320,7 @@ def _train_parallel(work: list[tuple[LibraryData, list[int]]], c: Mapping[str, A
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from multiprocessing import get_context
 
-    order = sorted(range(len(work)), key=lambda i: -_group_cost(*work[i]))
+    order = list(range(len(work)))
     results: list[list[dict[str, Any]] | None] = [None] * len(work)
     pool = ProcessPoolExecutor(max_workers=min(n_jobs, len(work)), mp_context=get_context("spawn"))
     try:
@@ -331,9 +407,12 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n_todo, desc="models", unit="model", position=0, leave=True)
-    work = [(data, layers) for data, _, todo in jobs if todo
-            for layers in ([todo] if bool(c.get("group", True)) else [[v] for v in todo])]
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    work = _plan(jobs, bool(c.get("group", True)), n_jobs if world == 1 else 1)
+    if work:
+        from .runtime import keep_freed_memory
+
+        keep_freed_memory()  # speed only (models/runtime.py)
     try:
         if n_jobs <= 1 or len(work) <= 1 or world > 1:
             results = [_train_group(data, layers, c, run_dir, lib_dir, bar) for data, layers in work]
@@ -342,7 +421,13 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     finally:
         if bar is not None:
             bar.close()
-    trained: list[dict[str, Any]] = [t for r in results for t in r]
+    # in config order (family, view set, l), whatever order the plan trained them in
+    trained: list[dict[str, Any]] = sorted((t for r in results for t in r), key=lambda t: (
+        families.index(t["family"]), view_sets.index(t["view_set"]), int(t["layers"])))
+    infos = [read_model_json(model_dir(lib_dir, d.family, d.view_set, v)) for d, w, _ in jobs for v in w
+             if (model_dir(lib_dir, d.family, d.view_set, v) / MODEL_JSON).is_file()] if rank == 0 else []
+    convergence = convergence_table(infos)
+    curves = plot_learning_curves(infos, run_dir / "learning_curves.png") if rank == 0 and infos else None
     summary = {
         "library_dir": str(lib_dir),
         "jobs": [{"family": d.family, "view_set": d.view_set, "max_layers": d.max_layers, "layers": w,
@@ -351,6 +436,9 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                   "samples": d.summary.get("samples"), "missing_samples": d.summary.get("missing")}
                  for d, w, t in jobs],
         "trained": trained,
+        "convergence": {k: v for k, v in convergence.items() if k != "models"},
+        "models": convergence["models"],
+        "learning_curves": None if curves is None else str(curves),
         "seconds": round(time.perf_counter() - t0, 3),
     }
     if rank == 0:
@@ -369,7 +457,18 @@ def _format_summary(s: Mapping[str, Any]) -> str:
     for t in s["trained"]:
         m = t["metrics"]
         acc = m.get("val/acc")
+        conv = t.get("convergence") or {}
+        a = conv.get("accuracy") or {}
+        extra = ""
+        if conv:
+            extra = (f"; eval mode train / val {_pct(a['train']['eval'])} / {_pct(a['val']['eval'])}, recalibrated BN "
+                     f"val {_pct(a['val']['recalibrated'])}, BN1 variance ratio {conv['bn_ratio']:.3g}"
+                     + ("  NOT CONVERGED" if conv["not_converged"] else ""))
         lines.append(f"  {t['family']}/{t['view_set']}/L{t['layers']}: val/acc "
-                     f"{'n/a' if acc is None else f'{100 * acc:.2f} %'}")
+                     f"{'n/a' if acc is None else f'{100 * acc:.2f} %'}{extra}")
+    conv = dict(s["convergence"], models=s.get("models", []))
+    lines += ["  " + ln for ln in format_not_converged(conv)]
+    if s.get("learning_curves"):
+        lines.append(f"  curves       {s['learning_curves']}")
     lines.append(f"  seconds      {s['seconds']:.1f}")
     return "\n".join(lines)

@@ -4,10 +4,16 @@ Layout (one folder per model; written to a temporary folder and renamed into pla
 complete or does not exist)::
 
     <library_dir>/<family>/<view_set>/L<l>/weights.safetensors   the ThorMLP state dict (safetensors: no pickle)
+    <library_dir>/<family>/<view_set>/L<l>/bn_recalibrated.safetensors
+                                                                  every BatchNorm's running mean / variance
+                                                                  re-estimated on the training rows after
+                                                                  training (models.convergence; used only with
+                                                                  ``bn_statistics="recalibrated"``)
     <library_dir>/<family>/<view_set>/L<l>/model.json            format, architecture, class names in order,
                                                                   input size, descriptor cache key, colour
                                                                   network key, seed, recipe, git commit,
-                                                                  final metrics, tensor shapes
+                                                                  final metrics, convergence figures, learning
+                                                                  curves, tensor shapes
 """
 
 from __future__ import annotations
@@ -25,21 +31,27 @@ from ..errors import ConfigError
 from ..runinfo import atomic_write_text
 from .mlp import ThorMLP
 
-__all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION", "WEIGHTS_FILE", "MODEL_JSON", "model_dir", "save_model",
-           "load_model", "read_model_json", "check_keys", "LoadedModel", "ModelLibrary"]
+__all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION", "WEIGHTS_FILE", "BN_RECALIBRATED_FILE", "MODEL_JSON",
+           "BN_STATISTICS", "model_dir", "save_model", "load_model", "read_model_json", "check_keys", "LoadedModel",
+           "ModelLibrary"]
 
 MODEL_FORMAT = "thor2exp.model"
 MODEL_FORMAT_VERSION = 1
 WEIGHTS_FILE = "weights.safetensors"
+BN_RECALIBRATED_FILE = "bn_recalibrated.safetensors"
 MODEL_JSON = "model.json"
+#: which BatchNorm running statistics a loaded model uses: as trained (THOR), or re-estimated after training.
+BN_STATISTICS = ("trained", "recalibrated")
 
 
 def model_dir(library_dir: str | Path, family: str, view_set: str, layers: int) -> Path:
     return Path(library_dir) / family / view_set / f"L{int(layers)}"
 
 
-def save_model(folder: str | Path, state: Mapping[str, torch.Tensor], info: Mapping[str, Any]) -> Path:
-    """Write ``weights.safetensors`` + ``model.json`` into a temporary sibling and rename it to ``folder``."""
+def save_model(folder: str | Path, state: Mapping[str, torch.Tensor], info: Mapping[str, Any],
+               bn_recalibrated: Mapping[str, torch.Tensor] | None = None) -> Path:
+    """Write ``weights.safetensors`` (+ ``bn_recalibrated.safetensors``) + ``model.json`` into a temporary sibling
+    and rename it to ``folder``."""
     from safetensors.torch import save_file
 
     folder = Path(folder)
@@ -52,6 +64,13 @@ def save_model(folder: str | Path, state: Mapping[str, torch.Tensor], info: Mapp
     doc = dict(info, format=MODEL_FORMAT, format_version=MODEL_FORMAT_VERSION, weights=WEIGHTS_FILE,
                tensors={k: {"shape": list(v.shape), "dtype": str(v.dtype).replace("torch.", "")}
                         for k, v in tensors.items()})
+    if bn_recalibrated is not None:
+        bad = sorted(set(bn_recalibrated) - set(tensors))
+        if bad:
+            raise ValueError(f"bn_recalibrated: {bad} are not tensors of the model")
+        save_file({k: v.detach().cpu().contiguous() for k, v in bn_recalibrated.items()},
+                  str(tmp / BN_RECALIBRATED_FILE), metadata={"format": MODEL_FORMAT})
+        doc["bn_recalibrated"] = BN_RECALIBRATED_FILE
     atomic_write_text(tmp / MODEL_JSON, json.dumps(doc, indent=2, sort_keys=True, default=str))
     if folder.exists():
         shutil.rmtree(folder)
@@ -98,11 +117,17 @@ class LoadedModel:
         return int(self.info["layers"])
 
 
-def load_model(folder: str | Path) -> LoadedModel:
-    """Rebuild the ThorMLP of a model folder; its weights must match ``model.json`` tensor by tensor."""
+def load_model(folder: str | Path, bn_statistics: str = "trained") -> LoadedModel:
+    """Rebuild the ThorMLP of a model folder; its weights must match ``model.json`` tensor by tensor.
+
+    ``bn_statistics="recalibrated"``: every BatchNorm's running mean / variance from ``bn_recalibrated.safetensors``
+    (re-estimated on the training rows after training; the ``bn_recalibration`` ablation) instead of the trained
+    ones."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
+    if bn_statistics not in BN_STATISTICS:
+        raise ConfigError(f"bn_statistics={bn_statistics!r}: choose one of {list(BN_STATISTICS)}")
     folder = Path(folder)
     doc = read_model_json(folder)
     arch = doc["architecture"]
@@ -127,9 +152,33 @@ def load_model(folder: str | Path) -> LoadedModel:
     if extra:
         raise ConfigError(f"{wpath}: unexpected tensors {extra[:5]}; they do not belong to the architecture in "
                           f"{folder / MODEL_JSON}")
+    if bn_statistics == "recalibrated":
+        state = dict(state)
+        state.update(_recalibrated(folder, doc, expect))
     model.load_state_dict(state)
     model.eval()
     return LoadedModel(model=model, info=doc, path=folder)
+
+
+def _recalibrated(folder: Path, doc: Mapping[str, Any], expect: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    name = doc.get("bn_recalibrated")
+    if not name:
+        raise ConfigError(f"{folder / MODEL_JSON}: no recalibrated BatchNorm statistics (trained before they were "
+                          f"recorded); retrain the library to use bn_statistics=recalibrated")
+    path = folder / str(name)
+    try:
+        stats = load_file(str(path))
+    except (OSError, SafetensorError) as e:
+        raise ConfigError(f"{path}: unreadable recalibrated BatchNorm statistics ({e}); delete {folder} and "
+                          f"train the model again") from e
+    for k, v in stats.items():
+        if k not in expect or not k.endswith(("running_mean", "running_var")) or v.shape != expect[k].shape:
+            raise ConfigError(f"{path}: tensor {k!r} {list(v.shape)} is not a BatchNorm statistic of the model in "
+                              f"{folder / MODEL_JSON}; delete the folder and train the model again")
+    return stats
 
 
 class ModelLibrary:
@@ -140,14 +189,15 @@ class ModelLibrary:
         self.models = dict(sorted(models.items()))
 
     @classmethod
-    def load(cls, path: str | Path) -> "ModelLibrary":
+    def load(cls, path: str | Path, bn_statistics: str = "trained") -> "ModelLibrary":
+        """Every model folder under ``path`` (``bn_statistics``: see :func:`load_model`)."""
         root = Path(path)
         if not root.is_dir():
             raise ConfigError(f"model library {root}: no such folder (train it with thor2-train library_dir={root})")
         models = {}
         for mj in sorted(root.glob(f"*/*/L*/{MODEL_JSON}")):
             folder = mj.parent
-            lm = load_model(folder)
+            lm = load_model(folder, bn_statistics)
             key = (str(lm.info["family"]), str(lm.info["view_set"]), int(lm.info["layers"]))
             models[key] = lm
         if not models:

@@ -118,6 +118,9 @@ class LibraryModule(L.LightningModule):
         self.best_acc = [-1.0] * n
         self.best_states: list[dict[str, torch.Tensor] | None] = [None] * n
         self.best_epoch = [-1] * n
+        # learning curves: per model, one value per finished epoch (travel with the checkpoint)
+        self.history: list[dict[str, list[float]]] = [
+            {"train_loss": [], "train_acc": [], "val_loss": [], "val_acc": []} for _ in range(n)]
 
     # -- optimisation -------------------------------------------------------------------------------------
     def configure_optimizers(self):
@@ -156,16 +159,22 @@ class LibraryModule(L.LightningModule):
 
     def _log_epoch(self, split: str, accs) -> list[float]:
         out = []
+        losses: list[float | None] = [None] * len(self.layers)
         if split in self._sums:
             mean = self._sums[split] / self._sums[split + "_n"]
-            for v, m in zip(self.layers, mean):
+            for i, (v, m) in enumerate(zip(self.layers, mean)):
                 self.log(f"{split}/loss/L{v}", m, on_step=False, on_epoch=True, sync_dist=True)
+                losses[i] = float(m)
             del self._sums[split], self._sums[split + "_n"]
         for v, acc in zip(self.layers, accs):
             a = acc.compute()
             out.append(float(a))
             self.log(f"{split}/acc/L{v}", a, on_step=False, on_epoch=True, sync_dist=True)
             acc.reset()
+        if not self.trainer.sanity_checking:
+            for h, loss, a in zip(self.history, losses, out):
+                h[f"{split}_loss"].append(loss)
+                h[f"{split}_acc"].append(a)
         return out
 
     def on_train_epoch_end(self) -> None:
@@ -185,7 +194,8 @@ class LibraryModule(L.LightningModule):
         checkpoint["thor2exp"] = {
             "generators": [m.generator.get_state() for m in self.group.models],
             "best_acc": list(self.best_acc), "best_epoch": list(self.best_epoch),
-            "best_states": [s if s is not None else {} for s in self.best_states]}
+            "best_states": [s if s is not None else {} for s in self.best_states],
+            "history": [{k: list(v) for k, v in h.items()} for h in self.history]}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         extra = checkpoint.get("thor2exp")
@@ -196,6 +206,8 @@ class LibraryModule(L.LightningModule):
         self.best_acc = list(extra["best_acc"])
         self.best_epoch = list(extra["best_epoch"])
         self.best_states = [s or None for s in extra["best_states"]]
+        if "history" in extra:
+            self.history = [{k: list(v) for k, v in h.items()} for h in extra["history"]]
 
     # -- results --------------------------------------------------------------------------------------------
     def final_state(self, layers: int) -> dict[str, torch.Tensor]:
