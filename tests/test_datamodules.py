@@ -439,3 +439,23 @@ def test_eval_records_do_not_depend_on_the_unit_size(scenes, tmp_path):
     np.testing.assert_array_equal(dm.features("tops"), ref.features("tops"))
     assert sorted((e.frame_id, e.reason, e.count) for e in dm.excluded) == \
         sorted((e.frame_id, e.reason, e.count) for e in ref.excluded)
+
+
+def test_preloaded_rows_equal_the_gathered_ones(tmp_path):
+    """DescriptorDataset.preload keeps X_L in memory: every batch is bit for bit the one gathered from the maps."""
+    from thor2exp.data.cache import ChunkedArray
+    from thor2exp.data.datamodules import DescriptorDataset
+
+    rng = np.random.default_rng(1)
+    img = rng.random((20, 3, 32, 32), dtype=np.float32)
+    img[3, 1, 0, 0] = np.nan                              # nan_to_num must be the same in both paths
+    emb = rng.random((20, 3, 5, 31), dtype=np.float32)
+    a = DescriptorDataset(ChunkedArray([img[:9], img[9:]], "images"), np.arange(2, 18), np.arange(16) % 3, 2,
+                          "tops2", ChunkedArray([emb[:9], emb[9:]], "embeddings"))
+    b = DescriptorDataset(ChunkedArray([img[:9], img[9:]], "images"), np.arange(2, 18), np.arange(16) % 3, 2,
+                          "tops2", ChunkedArray([emb[:9], emb[9:]], "embeddings"))
+    assert b.preload() and not DescriptorDataset(a.images, a.rows, a.labels, 2, "tops2", a.embeddings).preload(10)
+    for pos in ([0, 5, 1], list(range(16)), [15]):
+        xa, ya = a.__getitems__(pos)
+        xb, yb = b.__getitems__(pos)
+        assert torch.equal(xa, xb) and torch.equal(ya, yb) and xa.dtype == xb.dtype

@@ -165,6 +165,7 @@ class DescriptorDataset(Dataset):
         self.rows = np.asarray(rows, dtype=np.int64)
         self.labels = np.asarray(labels, dtype=np.int64)
         self.layers, self.features_kind = int(layers), features
+        self._x: torch.Tensor | None = None  # preload(): every row's X_L, computed once
 
     def __len__(self) -> int:
         return int(self.rows.shape[0])
@@ -180,8 +181,19 @@ class DescriptorDataset(Dataset):
         emb = self.embeddings.take(rows) if (self.features_kind == "tops2") else None
         return layer_features(self.images.take(rows), self.layers, emb, self.features_kind)
 
+    def preload(self, max_bytes: int = 1 << 30) -> bool:
+        """Compute every row's X_L once and keep it in memory when it takes at most ``max_bytes`` (a batch is then
+        one row gather instead of a gather from the memory maps plus padding and ``nan_to_num``; the values are the
+        same bit for bit). Returns whether it did. Not for ``num_workers > 0`` loaders (the tensor would be copied
+        to every worker)."""
+        if self._x is None and len(self) * self.dim * 4 <= max_bytes:
+            self._x = torch.from_numpy(self.features(np.arange(len(self))))
+        return self._x is not None
+
     def __getitems__(self, positions: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
         pos = np.asarray(positions, dtype=np.int64)
+        if self._x is not None:
+            return self._x[torch.from_numpy(pos)], torch.from_numpy(self.labels[pos])
         return torch.from_numpy(self.features(pos)), torch.from_numpy(self.labels[pos])
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -163,6 +163,9 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
         if {k: saved.get(k) for k in hparams} != json.loads(json.dumps(hparams)):
             raise ConfigError(f"{ckpt}: the interrupted run had other settings than this one; delete {work} to "
                               f"start these models afresh")
+    if int(c.get("num_workers", 0)) == 0:  # X_Lmax in memory when small (speed only: the same values)
+        data.datamodule.train_set.preload()
+        data.datamodule.val_set.preload()
     L.seed_everything(seed, workers=True, verbose=False)
     module = LibraryModule(**hparams)
     logger = build_logger(c.get("logger"), run_dir / "logs" / family / view_set, name)
@@ -215,7 +218,8 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
             save_model(model_dir(lib_dir, family, view_set, v), module.final_state(v), info,
                        bn_recalibrated=bn_stats)
             out.append({"family": family, "view_set": view_set, "layers": v, "metrics": final,
-                        "convergence": conv, "history": module.history[i]})
+                        "convergence": conv, "history": module.history[i], "unit": name,
+                        "unit_steps": int(trainer.global_step), "unit_seconds": round(seconds, 3)})
         print(_group_line(family, view_set, name, out[-len(layers):], seconds, int(trainer.global_step),
                           conv_seconds), flush=True)
         ckpt.unlink(missing_ok=True)

@@ -3,7 +3,7 @@
 A (family, view set) group trains its models l = 1..L_max side by side (:mod:`thor2exp.models.group`); the
 groups differ in cost by up to ~4x (M2's inputs are 1.7x M1's, the top set has ~1.8x the rows of the others), so
 N processes that each take whole groups idle while the last, largest one finishes (for the demo's six groups on
-two processes the longest-first order leaves one process idle ~9 % of the time). :func:`plan_units` splits the
+two processes the longest-first order of whole groups takes 7.5 % longer than a perfect split). :func:`plan_units` splits the
 largest groups into sub-groups of models until the longest-first schedule is within ``tolerance`` of a perfect
 split of the total. A model trains exactly as it would alone or in any group (same initial weights, dropout
 masks, batch order; tested bit for bit), so the plan changes when each model trains, never its weights.
