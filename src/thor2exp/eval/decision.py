@@ -16,8 +16,13 @@ Per object and family (M1 on TOPS, M2 on TOPS2):
 
 Methods (:func:`decide_methods`): ``thor`` (M1 only), ``m2_only`` and ``thor2`` with ``fusion`` = ``final``
 (A17: the more confident of the M1 and M2 decisions, a tie goes to M1), ``per_set`` (per view set the more
-confident of M1 / M2, tie M1, then the rule step) or ``mean`` (per view set the mean of the two probability
-vectors, then the rule step).
+confident of M1 / M2, tie M1, then the rule step), ``mean`` (per view set the mean of the two probability
+vectors, then the rule step), ``product`` (per view set the renormalised product p1 · p2, then the rule step),
+``calibrated`` (each family's per-set softmax tempered with its validation temperature, each family's rule step,
+then the A17 max rule on the calibrated confidences) or ``percentile`` (each family's decision as THOR's, its
+confidence replaced by its percentile among the family's validation confidences, then the max rule). The last two
+need a :class:`~thor2exp.eval.fusion.FusionFit` (:data:`FITTED_FUSIONS`); no rule sees a label of the evaluated
+objects.
 """
 
 from __future__ import annotations
@@ -28,11 +33,13 @@ from typing import Any, Iterable, Mapping, Protocol, Sequence
 import numpy as np
 
 from ..errors import ConfigError
+from .fusion import FusionFit, percentile_rank, product_probs, temper
 
 __all__ = ["VIEW_SETS", "RETURN_CODES", "PATHS", "FAMILIES", "FUSIONS", "METHODS", "view_layers", "DecisionPlan",
            "plan_from_views", "code_index", "Predictor", "predict_sets", "predict_families", "model_calls",
-           "ModelCall", "SetPredictions", "FamilyDecision",
-           "two_set_rule", "family_decision", "MethodDecision", "fuse_final", "fuse_sets", "decide_methods"]
+           "ModelCall", "SetPredictions", "FamilyDecision", "FITTED_FUSIONS", "SET_FUSIONS",
+           "two_set_rule", "family_decision", "MethodDecision", "fuse_final", "fuse_sets", "fuse_calibrated",
+           "fuse_percentile", "decide_methods"]
 
 VIEW_SETS = ("front", "side", "top")
 #: THOR's cmp3 return codes (spec §6.4 step 20), in the column order of a rule matrix.
@@ -44,7 +51,11 @@ for _i, _c in enumerate(RETURN_CODES):
 PATHS = ("single", "agree", "only_a_possible", "only_b_possible", "both_possible", "neither_possible",
          "confidence")
 FAMILIES = ("m1", "m2")
-FUSIONS = ("final", "per_set", "mean")
+FUSIONS = ("final", "per_set", "mean", "product", "calibrated", "percentile")
+#: fusions that combine the two families per view set, before one rule step
+SET_FUSIONS = ("per_set", "mean", "product")
+#: fusions that need the library's validation fit (:class:`~thor2exp.eval.fusion.FusionFit`)
+FITTED_FUSIONS = ("calibrated", "percentile")
 METHODS = ("thor", "m2_only", "thor2")
 
 
@@ -334,11 +345,14 @@ def fuse_final(m1: FamilyDecision, m2: FamilyDecision) -> MethodDecision:
 def fuse_sets(p1: np.ndarray, p2: np.ndarray, plan: DecisionPlan, possible: np.ndarray | None,
               mode: str) -> FamilyDecision:
     """Fuse M1 and M2 per view set before the rule step: ``per_set`` = the more confident model's softmax
-    (tie: M1), ``mean`` = the mean of the two probability vectors."""
+    (tie: M1), ``mean`` = the mean of the two probability vectors, ``product`` = their renormalised product
+    (p ∝ p1 · p2, :func:`~thor2exp.eval.fusion.product_probs`)."""
     if mode == "mean":
         return family_decision((p1 + p2) * np.float32(0.5), plan, possible)
+    if mode == "product":
+        return family_decision(product_probs(p1, p2), plan, possible)
     if mode != "per_set":
-        raise ConfigError(f"fusion={mode!r}: per-set fusion is per_set or mean")
+        raise ConfigError(f"fusion={mode!r}: per-set fusion is one of {list(SET_FUSIONS)}")
     c1 = np.nanmax(np.where(np.isfinite(p1), p1, -np.inf), axis=2)
     c2 = np.nanmax(np.where(np.isfinite(p2), p2, -np.inf), axis=2)
     take2 = c2 > c1
@@ -346,13 +360,38 @@ def fuse_sets(p1: np.ndarray, p2: np.ndarray, plan: DecisionPlan, possible: np.n
     return family_decision(fused, plan, possible, source=take2.astype(np.int8))
 
 
+def fuse_calibrated(p1: np.ndarray, p2: np.ndarray, plan: DecisionPlan, possible: np.ndarray | None,
+                    fit: FusionFit) -> tuple[MethodDecision, FamilyDecision, FamilyDecision]:
+    """``calibrated``: each family's per-set softmax tempered with its validation temperature
+    (p_T ∝ exp(log p / T)), each family's THOR rule step on the tempered probabilities, then :func:`fuse_final`
+    (the more confident calibrated decision, tie M1). Returns (decision, tempered M1 decision, tempered M2 one)."""
+    fit.require(("m1", "m2"), "temperature")
+    c1 = family_decision(temper(p1, fit.temperature["m1"]), plan, possible)
+    c2 = family_decision(temper(p2, fit.temperature["m2"]), plan, possible)
+    return fuse_final(c1, c2), c1, c2
+
+
+def fuse_percentile(m1: FamilyDecision, m2: FamilyDecision, fit: FusionFit) -> MethodDecision:
+    """``percentile``: each family's decision (THOR's rule, unchanged) with its confidence replaced by its mid-rank
+    percentile among that family's validation confidences; M2 when its percentile is strictly higher (tie M1).
+    The reported probability is the chosen family's own (a percentile is not a probability)."""
+    fit.require(("m1", "m2"), "confidences")
+    r1 = percentile_rank(fit.confidences["m1"], m1.prob)
+    r2 = percentile_rank(fit.confidences["m2"], m2.prob)
+    take2 = r2 > r1
+    return MethodDecision(np.where(take2, m2.label, m1.label), np.where(take2, m2.prob, m1.prob),
+                          take2.astype(np.int8))
+
+
 def decide_methods(probs: Mapping[str, np.ndarray], plan: DecisionPlan, possible: np.ndarray | None,
-                   methods: Iterable[str] = METHODS, fusion: str = "final"
+                   methods: Iterable[str] = METHODS, fusion: str = "final", fit: FusionFit | None = None
                    ) -> tuple[dict[str, FamilyDecision], dict[str, MethodDecision]]:
     """Every family's decision and every method's final decision.
 
     ``probs``: family -> (n, 2, C) per-set softmax (:attr:`SetPredictions.probs`). Returns
     (family decisions, method decisions); ``thor2`` needs both families, ``thor`` M1, ``m2_only`` M2.
+    ``fit``: the library's validation fit, required by ``thor2`` with a fusion in :data:`FITTED_FUSIONS`
+    (``calibrated`` also returns the tempered family decisions as ``m1_calibrated`` / ``m2_calibrated``).
     """
     methods = list(methods)
     bad = [m for m in methods if m not in METHODS]
@@ -366,6 +405,10 @@ def decide_methods(probs: Mapping[str, np.ndarray], plan: DecisionPlan, possible
     missing = sorted(need - set(probs))
     if missing:
         raise ConfigError(f"methods {methods} need the families {sorted(need)}; no predictions for {missing}")
+    if "thor2" in methods and fusion in FITTED_FUSIONS and fit is None:
+        raise ConfigError(f"fusion={fusion!r} needs the library's validation fit (temperatures / validation "
+                          f"confidences, thor2exp.eval.validation.library_fit; thor2-eval computes it from the "
+                          f"library's validation rows: give it views_root=<the synthetic view library>)")
     fam = {f: family_decision(probs[f], plan, possible) for f in FAMILIES if f in probs}
     out: dict[str, MethodDecision] = {}
     n = len(plan)
@@ -376,10 +419,15 @@ def decide_methods(probs: Mapping[str, np.ndarray], plan: DecisionPlan, possible
             out[m] = MethodDecision(fam["m2"].label, fam["m2"].prob, np.ones(n, np.int8))
         elif fusion == "final":
             out[m] = fuse_final(fam["m1"], fam["m2"])
+        elif fusion == "calibrated":
+            out[m], fam["m1_calibrated"], fam["m2_calibrated"] = fuse_calibrated(probs["m1"], probs["m2"], plan,
+                                                                                 possible, fit)
+        elif fusion == "percentile":
+            out[m] = fuse_percentile(fam["m1"], fam["m2"], fit)
         else:
             fd = fuse_sets(probs["m1"], probs["m2"], plan, possible, fusion)
             fam["fused"] = fd
-            if fd.source is None:  # mean: both families decided together
+            if fd.source is None:  # mean / product: both families decided together
                 src = np.full(n, -1, np.int8)
             else:
                 src = np.take_along_axis(fd.source, fd.chosen[:, None].astype(np.int64), axis=1)[:, 0]

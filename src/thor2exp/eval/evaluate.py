@@ -26,10 +26,11 @@ from ..errors import ConfigError
 from . import metrics as M
 from .decision import (FAMILIES, FUSIONS, METHODS, DecisionPlan, FamilyDecision, MethodDecision, Predictor,
                        decide_methods, plan_from_views, predict_families)
+from .fusion import FusionFit
 
 __all__ = ["EvalParams", "ObjectInfo", "EvalPlan", "EvalResult", "ExternalMethod", "EXTERNAL_METHODS", "plan_views",
            "plan_evaluation", "predict_batch",
-           "finish_evaluation", "evaluate_arrays", "LAYER_SOURCES"]
+           "finish_evaluation", "evaluate_arrays", "LAYER_SOURCES", "fit_record"]
 
 LAYER_SOURCES = ("view", "max")
 #: methods that come from outside the descriptor path (:class:`ExternalMethod`); they may appear in ``eval.mcnemar``
@@ -44,7 +45,8 @@ class EvalParams:
     """Settings of the decision and the metrics (config group ``eval``; keys = these fields).
 
     methods: which of thor | m2_only | thor2 to decide (``thor`` needs M1 only, ``m2_only`` M2 only).
-    fusion: how ``thor2`` combines M1 / M2: final (A17) | per_set | mean.
+    fusion: how ``thor2`` combines M1 / M2: final (A17) | per_set | mean | product | calibrated | percentile
+        (docs/eval.md; calibrated / percentile need the library's validation fit).
     layer_source: ``view`` (L from the view facts, THOR) | ``max`` (always the library's largest L: the layer
         half of the ``no_object_unity`` ablation).
     strict: a missing (family, view set, L) model raises instead of being counted as ``no_model``.
@@ -223,12 +225,14 @@ def _missing_models(ep: EvalPlan, f: str, bad: np.ndarray) -> list[str]:
 
 def finish_evaluation(ep: EvalPlan, params: EvalParams, possible: np.ndarray | None,
                       extra_excluded: Mapping[str, int] | None = None, rule_info: Mapping[str, Any] | None = None,
-                      external: Mapping[str, ExternalMethod] | None = None) -> EvalResult:
+                      external: Mapping[str, ExternalMethod] | None = None, fit: FusionFit | None = None
+                      ) -> EvalResult:
     """Decide every method over all predicted objects, exclude ``no_model`` objects, compute the metrics.
 
     ``extra_excluded``: reason -> count of objects excluded before this stage (the descriptor cache's skips).
     ``external``: name (:data:`EXTERNAL_METHODS`) -> :class:`ExternalMethod`, decided after the descriptor
-    methods, on the common evaluated set (module docstring)."""
+    methods, on the common evaluated set (module docstring). ``fit``: the library's validation fit
+    (:mod:`thor2exp.eval.validation`) for the fitted fusion rules; recorded in metrics.json."""
     if ep.filled is not None and not ep.filled.all():
         raise ConfigError(f"{int((~ep.filled).sum())} planned objects got no predictions (the batches did not "
                           f"cover the dataset)")
@@ -257,12 +261,12 @@ def finish_evaluation(ep: EvalPlan, params: EvalParams, possible: np.ndarray | N
     keep = np.flatnonzero(ok)
     rows, plan, y = ep.rows[keep], ep.plan.take(keep), ep.y[keep]
     probs = {f: ep.probs[f][keep] for f in ep.families}
-    fams, meths = decide_methods(probs, plan, possible, params.methods, params.fusion)
+    fams, meths = decide_methods(probs, plan, possible, params.methods, params.fusion, fit)
     for name, ext in external.items():
         meths[name] = MethodDecision(ext.label[rows], ext.prob[rows],
                                      np.full(len(rows), EXTERNAL_DECIDED_BY, np.int8))
     tags = [ep.objects[int(r)].tags for r in rows]
-    doc = compute_metrics(ep.class_names, y, fams, meths, tags, params, excluded, extra_excluded, rule_info)
+    doc = compute_metrics(ep.class_names, y, fams, meths, tags, params, excluded, extra_excluded, rule_info, fit)
     if external:
         doc["external"] = {name: dict(ext.info) for name, ext in external.items()}
     return EvalResult(ep.objects, ep.class_names, rows, plan, y, fams, meths, excluded, doc)
@@ -271,8 +275,9 @@ def finish_evaluation(ep: EvalPlan, params: EvalParams, possible: np.ndarray | N
 def compute_metrics(class_names: Sequence[str], y: np.ndarray, fams: Mapping[str, FamilyDecision],
                     meths: Mapping[str, MethodDecision], tags: Sequence[Mapping[str, Any]], params: EvalParams,
                     excluded: Sequence[tuple[str, int, str]], extra_excluded: Mapping[str, int] | None = None,
-                    rule_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The metrics document (metrics.json) of decided objects."""
+                    rule_info: Mapping[str, Any] | None = None, fit: FusionFit | None = None) -> dict[str, Any]:
+    """The metrics document (metrics.json) of decided objects (``fusion``: the fusion diagnostics,
+    :func:`thor2exp.eval.metrics.fusion_diagnostics`, and the validation fit when one was used)."""
     c = len(class_names)
     groups = M.condition_groups(tags, params.conditions)
     by_reason: dict[str, int] = dict(extra_excluded or {})
@@ -307,7 +312,24 @@ def compute_metrics(class_names: Sequence[str], y: np.ndarray, fams: Mapping[str
                           for f in FAMILIES if f in fams}
     doc["paths"] = {f: {p: int(np.count_nonzero(fams[f].path == i)) for i, p in enumerate(_paths())}
                     for f in fams}
+    own = [f for f in FAMILIES if f in fams]
+    fusion = M.fusion_diagnostics(y, {f: fams[f].label for f in own}, {f: fams[f].prob for f in own},
+                                  {m: md.decided_by for m, md in meths.items() if m not in EXTERNAL_METHODS},
+                                  groups)
+    fusion["rule"] = params.fusion
+    if fit is not None:
+        fusion["fit"] = fit_record(fit)
+    doc["fusion"] = fusion
     return doc
+
+
+def fit_record(fit: FusionFit) -> dict[str, Any]:
+    """What metrics.json records of a validation fit: per family the temperature and a percentile table of its
+    validation confidences (n, quantiles, the share at >= 0.999), and the fit's own ``info``."""
+    qs = (0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99, 1.0)
+    conf = {f: {"n": int(len(c)), "quantiles": {f"{q:g}": float(np.quantile(c, q)) for q in qs},
+                "share_ge_0999": float(np.mean(c >= 0.999))} for f, c in fit.confidences.items()}
+    return {"temperature": dict(fit.temperature), "validation_confidence": conf, **dict(fit.info)}
 
 
 def _paths():
@@ -318,9 +340,10 @@ def _paths():
 
 def evaluate_arrays(objects: Sequence[ObjectInfo], predictor: Predictor, x_full: Mapping[str, np.ndarray],
                     params: EvalParams, possible: np.ndarray | None, max_layers: int,
-                    external: Mapping[str, ExternalMethod] | None = None) -> EvalResult:
+                    external: Mapping[str, ExternalMethod] | None = None, fit: FusionFit | None = None
+                    ) -> EvalResult:
     """All three steps on in-memory arrays (x_full: family -> (n_objects, L_max · d) rows of ``objects``)."""
     ep = plan_evaluation(objects, predictor.class_names, params, max_layers)
     if len(ep.rows):
         predict_batch(ep, predictor, np.arange(len(ep.rows)), {f: np.asarray(x)[ep.rows] for f, x in x_full.items()})
-    return finish_evaluation(ep, params, possible, external=external)
+    return finish_evaluation(ep, params, possible, external=external, fit=fit)

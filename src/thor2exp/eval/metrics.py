@@ -15,7 +15,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 __all__ = ["accuracy", "bootstrap_interval", "mcnemar_exact", "calibration", "condition_groups",
-           "accuracy_table", "per_class", "confusion", "DEFAULT_CONDITIONS"]
+           "accuracy_table", "per_class", "confusion", "DEFAULT_CONDITIONS", "HIST_BINS", "confidence_histogram",
+           "agreement", "fusion_diagnostics"]
 
 #: Condition groups reported when every key is present in the records' tags (UW-IS: environment × occlusion,
 #: each alone, light, category; OCID: camera). "All" is always reported.
@@ -166,6 +167,58 @@ def confusion(pred: np.ndarray, target: np.ndarray, n_classes: int) -> np.ndarra
     torch, _, mcm = _tm()
     return mcm(torch.from_numpy(np.asarray(pred, np.int64)), torch.from_numpy(np.asarray(target, np.int64)),
                num_classes=n_classes).numpy().astype(np.int64)
+
+
+#: equal-width bins of the confidence histograms over [0, 1]
+HIST_BINS = 20
+
+
+def confidence_histogram(prob: np.ndarray, correct: np.ndarray, n_bins: int = HIST_BINS) -> dict[str, Any]:
+    """Counts of right and wrong decisions per confidence bin ((i/n, (i+1)/n], the first bin includes 0), their
+    medians and the share of decisions with confidence >= 0.999 (a saturated model piles up in the last bin)."""
+    p = np.asarray(prob, np.float64)
+    ok = np.asarray(correct, bool)
+    b = np.clip(np.ceil(p * n_bins).astype(np.int64) - 1, 0, n_bins - 1) if len(p) else np.zeros(0, np.int64)
+    med = lambda a: None if len(a) == 0 else float(np.median(a))
+    return {"edges": [i / n_bins for i in range(n_bins + 1)],
+            "right": np.bincount(b[ok], minlength=n_bins).tolist(),
+            "wrong": np.bincount(b[~ok], minlength=n_bins).tolist(),
+            "median_right": med(p[ok]), "median_wrong": med(p[~ok]), "median": med(p),
+            "share_ge_0999": None if len(p) == 0 else float(np.mean(p >= 0.999)), "n": int(len(p))}
+
+
+def agreement(right_1: np.ndarray, right_2: np.ndarray) -> dict[str, Any]:
+    """The agreement table of two families' correctness: both right / only the first / only the second / neither,
+    and the oracle (right if either is: the ceiling of any rule that picks one of the two decisions)."""
+    a, b = np.asarray(right_1, bool), np.asarray(right_2, bool)
+    n = int(len(a))
+    either = int(np.count_nonzero(a | b))
+    return {"both_right": int(np.count_nonzero(a & b)), "only_m1": int(np.count_nonzero(a & ~b)),
+            "only_m2": int(np.count_nonzero(~a & b)), "neither": int(np.count_nonzero(~a & ~b)), "n": n,
+            "oracle_correct": either, "oracle_accuracy": None if n == 0 else either / n}
+
+
+def fusion_diagnostics(y: np.ndarray, family_labels: Mapping[str, np.ndarray], family_probs: Mapping[str, np.ndarray],
+                       decided_by: Mapping[str, np.ndarray], groups: Mapping[str, Mapping[str, np.ndarray]]
+                       ) -> dict[str, Any]:
+    """metrics.json's ``fusion`` block (docs/eval.md): per family the confidence histogram of its right and wrong
+    decisions; per method how many objects each family decided (0 = M1, 1 = M2, -1 = both together: mean /
+    product fusion); with both families the oracle accuracy and the agreement table, for All and every
+    condition group."""
+    y = np.asarray(y, np.int64)
+    right = {f: np.asarray(family_labels[f]) == y for f in family_labels}
+    out: dict[str, Any] = {
+        "confidence": {f: confidence_histogram(family_probs[f], right[f]) for f in family_labels},
+        "decided_by": {m: {"m1": int(np.count_nonzero(d == 0)), "m2": int(np.count_nonzero(d == 1)),
+                           "m1+m2": int(np.count_nonzero(d == -1))} for m, d in decided_by.items()},
+    }
+    if "m1" in right and "m2" in right:
+        out["agreement"] = {g: {v: agreement(right["m1"][rows], right["m2"][rows]) for v, rows in vals.items()}
+                            for g, vals in groups.items()}
+        out["oracle"] = {g: {v: {"accuracy": cell["oracle_accuracy"], "n": cell["n"],
+                                 "correct": cell["oracle_correct"]} for v, cell in vals.items()}
+                         for g, vals in out["agreement"].items()}
+    return out
 
 
 def finite_or_none(x: float) -> float | None:

@@ -17,6 +17,7 @@ from ..errors import ConfigError
 from .decision import Predictor
 from .evaluate import (EvalParams, EvalPlan, EvalResult, ExternalMethod, ObjectInfo, finish_evaluation,
                        plan_evaluation, predict_batch)
+from .fusion import FusionFit
 
 __all__ = ["EvalModule", "objects_from_records", "FEATURE_KEYS"]
 
@@ -39,13 +40,15 @@ class EvalModule(L.LightningModule):
     ``objects``: ObjectInfo per dataset row; ``possible``: the rule matrix (None = confidence only);
     ``extra_excluded``: reason -> count excluded before (the cache's skips); ``rule_info``: for metrics.json;
     ``external``: methods decided outside the descriptor path (:class:`~thor2exp.eval.evaluate.ExternalMethod`,
-    the ViT), per object."""
+    the ViT), per object; ``fit``: the library's validation fit for the fitted fusion rules."""
 
     def __init__(self, predictor: Predictor, objects, params: EvalParams, possible: np.ndarray | None,
                  max_layers: int, extra_excluded: Mapping[str, int] | None = None,
-                 rule_info: Mapping[str, Any] | None = None, external: Mapping[str, ExternalMethod] | None = None):
+                 rule_info: Mapping[str, Any] | None = None, external: Mapping[str, ExternalMethod] | None = None,
+                 fit: FusionFit | None = None):
         super().__init__()
         self.predictor, self.params, self.possible = predictor, params, possible
+        self.fit = fit
         self.external = dict(external or {})
         self.extra_excluded, self.rule_info = dict(extra_excluded or {}), rule_info
         self.objects = list(objects)
@@ -86,11 +89,11 @@ class EvalModule(L.LightningModule):
 
     def on_predict_epoch_end(self) -> None:
         self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info,
-                                        self.external)
+                                        self.external, self.fit)
 
     def on_test_epoch_end(self) -> None:
         self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info,
-                                        self.external)
+                                        self.external, self.fit)
         for m, d in self.result.metrics["methods"].items():
             a = d["accuracy"]["All"]["All"]["accuracy"]
             if a is not None and a == a:

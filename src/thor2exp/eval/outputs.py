@@ -20,7 +20,7 @@ from .decision import FAMILIES, PATHS, VIEW_SETS
 from .evaluate import EXTERNAL_METHODS, EvalResult
 
 __all__ = ["CONDITION_COLUMNS", "prediction_rows", "write_predictions", "write_metrics", "format_table",
-           "plot_confusion", "plot_reliability", "plot_scenes", "write_outputs"]
+           "format_fusion", "plot_confusion", "plot_reliability", "plot_fusion", "plot_scenes", "write_outputs"]
 
 CONDITION_COLUMNS = ("environment", "light", "occlusion", "category", "camera")
 
@@ -134,10 +134,45 @@ def format_table(doc: Mapping[str, Any]) -> str:
     for f, c in doc.get("calibration", {}).items():
         if c["ece"] is not None:
             lines.append(f"ECE {f}: {c['ece']:.4f}")
+    lines += format_fusion(doc)
     for m, info in doc.get("external", {}).items():
         if info.get("note"):
             lines.append(f"note {m}: {info['note']}")
     return "\n".join(lines)
+
+
+def format_fusion(doc: Mapping[str, Any]) -> list[str]:
+    """The fusion diagnostics of metrics.json as printed lines (none for a document without them)."""
+    fu = doc.get("fusion")
+    if not fu:
+        return []
+    out = []
+    for m, d in fu.get("decided_by", {}).items():
+        if m == "thor2":
+            n = sum(d.values())
+            out.append(f"fusion {fu.get('rule')}: thor2 decided by M1 {d['m1']}, M2 {d['m2']}"
+                       + (f", both together {d['m1+m2']}" if d["m1+m2"] else "") + f" (of {n})")
+    ag = (fu.get("agreement") or {}).get("All", {}).get("All")
+    if ag:
+        acc = "n/a" if ag["oracle_accuracy"] is None else f"{100 * ag['oracle_accuracy']:.2f} %"
+        out.append(f"oracle (M1 or M2 right, the ceiling of any fusion): {acc}; both right {ag['both_right']}, "
+                   f"only M1 {ag['only_m1']}, only M2 {ag['only_m2']}, neither {ag['neither']}")
+    med = []
+    for f, h in fu.get("confidence", {}).items():
+        r, w = h["median_right"], h["median_wrong"]
+        fmt = lambda x: "n/a" if x is None else f"{x:.4f}"
+        sat = "" if h["share_ge_0999"] is None else f", >= 0.999: {100 * h['share_ge_0999']:.0f} %"
+        med.append(f"{f} {fmt(r)} / {fmt(w)}{sat}")
+    if med:
+        out.append("confidence median right / wrong: " + "; ".join(med))
+    fit = fu.get("fit")
+    if fit:
+        ts = []
+        for f, t in fit["temperature"].items():
+            fam = (fit.get("families") or {}).get(f, {})
+            ts.append(f"{f} T = {t:.4g}" + (" (at the search bound)" if fam.get("at_bound") else ""))
+        out.append("validation fit (library's synthetic validation rows): " + ", ".join(ts))
+    return out
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -200,6 +235,50 @@ def plot_reliability(calib: Mapping[str, Mapping[str, Any]], path: Path) -> Path
     ax.set_ylim(0, 1)
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("reliability of M1 / M2 decisions", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_fusion(fusion: Mapping[str, Any], path: Path) -> Path:
+    """The fusion diagnostics: per family the confidence histogram of right and wrong decisions, and the
+    agreement of the two families (both right / only M1 / only M2 / neither) per occlusion level and All, with the
+    oracle accuracy (the ceiling of any fusion of the two)."""
+    plt = _plt()
+    fams = list(fusion.get("confidence", {}))
+    ag = fusion.get("agreement")
+    n_pan = len(fams) + (1 if ag else 0)
+    fig, axes = plt.subplots(1, max(n_pan, 1), figsize=(4.2 * max(n_pan, 1), 3.6), squeeze=False)
+    for ax, f in zip(axes[0], fams):
+        h = fusion["confidence"][f]
+        e = np.asarray(h["edges"])
+        mid, w = (e[:-1] + e[1:]) / 2, np.diff(e)
+        ax.bar(mid, h["right"], width=w, color="tab:green", alpha=0.8, label="right")
+        ax.bar(mid, h["wrong"], width=w, bottom=h["right"], color="tab:red", alpha=0.8, label="wrong")
+        ax.set_xlim(0, 1)
+        ax.set_xlabel(f"{f} decision confidence")
+        ax.set_ylabel("objects")
+        ax.set_title(f"{f}: right / wrong by confidence (n = {h['n']})", fontsize=9)
+        ax.legend(fontsize=8, loc="upper left")
+    if ag:
+        ax = axes[0][n_pan - 1]
+        cells = [("All", ag["All"]["All"])]
+        for g in ("occlusion", "environment,occlusion", "camera"):
+            if g in ag:
+                cells += [(v.replace(",", "/"), c) for v, c in ag[g].items()]
+                break
+        names = [c[0] for c in cells]
+        bottom = np.zeros(len(cells))
+        for key, col, lab in (("both_right", "tab:green", "both right"), ("only_m1", "tab:blue", "only M1"),
+                              ("only_m2", "tab:orange", "only M2"), ("neither", "tab:red", "neither")):
+            v = np.array([c[1][key] / max(c[1]["n"], 1) for c in cells])
+            ax.bar(range(len(cells)), v, bottom=bottom, color=col, label=lab)
+            bottom += v
+        ax.set_xticks(range(len(cells)), names, rotation=30, fontsize=8)
+        ax.set_ylim(0, 1)
+        ax.set_ylabel("share of objects")
+        orc = ag["All"]["All"]["oracle_accuracy"]
+        ax.set_title("M1 / M2 agreement" + ("" if orc is None else f" (oracle {100 * orc:.1f} %)"), fontsize=9)
+        ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     return _save(fig, path)
 
@@ -271,6 +350,8 @@ def write_outputs(res: EvalResult, run_dir: Path, figures: bool = True,
                               for m, d in res.metrics["methods"].items()]
         if res.metrics.get("calibration"):
             paths["reliability"] = str(plot_reliability(res.metrics["calibration"], fig_dir / "reliability.png"))
+        if res.metrics.get("fusion", {}).get("confidence"):
+            paths["fusion"] = str(plot_fusion(res.metrics["fusion"], fig_dir / "fusion.png"))
         if frames and scenes_per_condition > 0:
             method = scene_method or default_scene_method(res.methods)
             paths["scenes"] = [str(p) for p in plot_scenes(res, frames, method, fig_dir, scenes_per_condition)]
