@@ -16,7 +16,8 @@ library: ???               # a thor2-train run folder (its train_summary.json na
 cache_dir: ${paths.cache_dir}      # the descriptor cache (shared with thor2-prepare / thor2-train)
 eval:                      # thor2exp.eval.EvalParams
   methods: [thor, m2_only, thor2]   # thor = M1 only; m2_only; thor2 = M1 + M2 fused
-  fusion: final            # final (A17: the more confident of the M1 / M2 decisions, tie M1) | per_set | mean
+  fusion: final            # final (A17: the more confident of the M1 / M2 decisions, tie M1) | per_set | mean |
+                           # product | calibrated | percentile (docs/eval.md "Fusion rules")
   layer_source: view       # view (L from the view facts, THOR) | max (always the largest L)
   strict: false            # true: a missing (family, view set, L) model is an error, not a counted no_model
   seed: 0                  # bootstrap seed
@@ -44,4 +45,6 @@ progress: false
 vit: null                  # a thor2-vit model folder (model.json) or run folder: adds the method `vit` (the RGB-D ViT
                            # on the crops of the same objects; all methods are then scored on their common objects)
 vit_batch_size: 32         # crops per ViT forward pass
+views_root: null           # the synthetic view library the library was trained on: its validation rows fit the
+                           # calibrated / percentile fusion rules (null: the dataset.root of library='s thor2-train run)
 ablation: thor2            # set by the ablation config (recorded in run_info.json)

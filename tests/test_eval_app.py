@@ -214,6 +214,66 @@ def test_key_mismatch_and_empty_dataset(setup, tmp_path):
         run_eval(compose_cfg("eval_app", eval_over(setup, library=str(tmp_path / "nope"))), tmp_path / "r3")
 
 
+def test_fitted_fusion_fits_on_the_librarys_validation_rows_only(setup, tmp_path):
+    """fusion_calibrated / fusion_percentile: the fit comes from the library's own validation rows (views_root from
+    the train run folder, or given), is cached once per library and recorded in metrics.json; with the scenes'
+    ground truth swapped (red_box <-> blue_slab) a fresh fit and every decision are unchanged."""
+    import csv
+
+    from thor2exp.eval.app import run_eval
+    from thor2exp.models.library import ModelLibrary
+
+    fit_dir = setup["cache"] / "fusion_fit"
+    shutil.rmtree(fit_dir, ignore_errors=True)
+    views = setup["base"] / "views"
+    swapped = make_scenes(tmp_path / "swapped", objects=tuple((("blue_slab", "red_box", "mug")[i],) + o[1:]
+                                                            for i, o in enumerate(OBJECTS)))
+
+    def run(name, folder, *extra, library=None):
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"ablation={name}", "figures=false", *extra,
+                                                   library=library)), tmp_path / folder)
+        with open(tmp_path / folder / "predictions.csv", newline="") as fh:
+            rows = [r for r in csv.DictReader(fh) if r["status"] == "evaluated"]
+        return json.loads((tmp_path / folder / "metrics.json").read_text()), rows
+
+    doc, rows_a = run("fusion_calibrated", "a")
+    fit = doc["fusion"]["fit"]
+    assert doc["settings"]["fusion"] == "calibrated" and set(fit["temperature"]) == {"m1", "m2"}
+    assert not fit["reused"] and fit["views_root"] == str(views)
+    lib = ModelLibrary.load(setup["lib"])
+    n_val = {(f, vs): json.loads((setup["lib"] / f / vs / "L1" / "model.json").read_text())["samples"]["val"]
+             for f, vs, _ in lib}
+    for f in ("m1", "m2"):  # every model of the family predicted its set's validation rows
+        assert fit["families"][f]["n"] == sum(n * sum(1 for k in lib if k[:2] == (f, vs))
+                                              for (g, vs), n in n_val.items() if g == f)
+        assert fit["validation_confidence"][f]["n"] == fit["families"][f]["n"]
+    assert [p.name for p in fit_dir.iterdir()] == [fit["key"]]
+    # another rule on the same library reuses the fit
+    doc_b, rows_b = run("fusion_percentile", "b")
+    assert doc_b["fusion"]["fit"]["reused"] and doc_b["fusion"]["fit"]["key"] == fit["key"]
+    # the ground truth of the scenes swapped: a fresh fit (library folder + views_root) is the same, and so is
+    # every decision
+    shutil.rmtree(fit_dir)
+    doc_s, rows_as = run("fusion_calibrated", "a_swapped", f"dataset.root={swapped}", f"views_root={views}",
+                         library=str(setup["lib"]))
+    assert not doc_s["fusion"]["fit"]["reused"] and doc_s["fusion"]["fit"]["temperature"] == fit["temperature"]
+    _, rows_bs = run("fusion_percentile", "b_swapped", f"dataset.root={swapped}")
+    for rows, rows_s in ((rows_a, rows_as), (rows_b, rows_bs)):
+        assert [r["true_class"] for r in rows] != [r["true_class"] for r in rows_s]
+        for col in ("thor2_label", "thor2_prob", "thor2_decided_by", "m1_label", "m2_label"):
+            assert [r[col] for r in rows] == [r[col] for r in rows_s], col
+    # a library folder records no view library: the fitted rules then need views_root
+    with pytest.raises(ConfigError, match="views_root="):
+        run("fusion_calibrated", "no_views", library=str(setup["lib"]))
+    # a view library the models were not trained on is refused
+    other = tmp_path / "other_views"
+    make_synthetic_library(other, objects=(("red_box", (0.06, 0.04, 0.03), (200, 30, 30)),
+                                           ("blue_slab", (0.06, 0.06, 0.02), (40, 60, 210))),
+                           azimuths=tuple(range(0, 360, 90)), polars=(40, 90, 140), size=(100, 75))
+    with pytest.raises(ConfigError, match="(trained on the descriptor cache entry|cannot be used)"):
+        run("fusion_calibrated", "other", f"views_root={other}")
+
+
 def test_lightning_test_loop(setup):
     import lightning as L
 
@@ -302,6 +362,9 @@ def test_every_ablation_composes(name):
               "m2_only": lambda: cfg["eval"]["methods"] == ["m2_only"],
               "fusion_per_set": lambda: cfg["eval"]["fusion"] == "per_set",
               "fusion_mean": lambda: cfg["eval"]["fusion"] == "mean",
+              "fusion_product": lambda: cfg["eval"]["fusion"] == "product",
+              "fusion_calibrated": lambda: cfg["eval"]["fusion"] == "calibrated",
+              "fusion_percentile": lambda: cfg["eval"]["fusion"] == "percentile",
               "no_rule_codes": lambda: cfg["rules"]["mode"] == "none",
               "best_checkpoint": lambda: cfg["expect_weights"] == "best",
               "thor2": lambda: cfg["eval"]["fusion"] == "final" and len(cfg["eval"]["methods"]) == 3}
@@ -310,7 +373,8 @@ def test_every_ablation_composes(name):
 
 
 #: ablations that change only the evaluation (or test-time descriptors): they run with the library of ``setup``
-EVAL_ONLY = ("thor", "m2_only", "thor2", "fusion_per_set", "fusion_mean", "no_rule_codes", "no_object_unity")
+EVAL_ONLY = ("thor", "m2_only", "thor2", "fusion_per_set", "fusion_mean", "fusion_product", "fusion_calibrated",
+             "fusion_percentile", "no_rule_codes", "no_object_unity")
 #: the others need a library trained with their settings; the default suite trains one for these two (the
 #: colour-network ablations build real 16 / 64-level networks: slow)
 OWN_LIBRARY_FAST = ("tops2_no_delta", "best_checkpoint")

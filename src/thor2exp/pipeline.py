@@ -206,12 +206,16 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                 "rules": c.get("rules"), "prepare": True, "prepare_workers": workers,
                 "batch_size": es["batch_size"], "frames_per_unit": es["frames_per_unit"], "figures": es["figures"],
                 "scenes_per_condition": es["scenes_per_condition"], "scene_method": es["scene_method"],
-                "progress": False, "expect_weights": c.get("expect_weights"), "ablation": c.get("ablation")}
+                "progress": False, "expect_weights": c.get("expect_weights"), "ablation": c.get("ablation"),
+                "views_root": str(views_root)}
     if vit is not None:  # only then: an evaluation without the ViT keeps its key
         eval_cfg.update(vit=vit["model_dir"], vit_batch_size=int(vit_cfg.get("eval_batch_size", 64)))
-    eval_key = stable_hash("eval-v1", lib_key, seed, {k: v for k, v in eval_cfg.items()
+    # eval-v2: metrics.json gained the fusion diagnostics and figures/ fusion.png (issue 22), so a finished
+    # evaluation of an earlier version is redone once (seconds; the library and the descriptors are reused).
+    # views_root follows data_root, like the library: not part of the key
+    eval_key = stable_hash("eval-v2", lib_key, seed, {k: v for k, v in eval_cfg.items()
                                                         if k not in ("progress", "prepare_workers", "library",
-                                                                     "cache_dir")}, length=12)
+                                                                     "cache_dir", "views_root")}, length=12)
     eval_dir = data_root / "eval" / eval_key
     print(f"\n=== thor2-run [{c['experiment']} seed={seed} ablation={c['ablation']}]: 06_eval ===", flush=True)
     t0 = time.perf_counter()

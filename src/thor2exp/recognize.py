@@ -219,6 +219,11 @@ class Recognizer:
         from .models.library import ModelLibrary
 
         params = EvalParams(methods=(method,), fusion=fusion, layer_source=layer_source)
+        from .eval.decision import FITTED_FUSIONS
+
+        if method == "thor2" and fusion in FITTED_FUSIONS:
+            raise ConfigError(f"fusion={fusion!r} needs the library's validation fit, which thor2-eval computes "
+                              f"(docs/eval.md); the recogniser supports fusion final, per_set, mean, product")
         if backend not in ("torch", "onnx"):
             raise ConfigError(f"backend={backend!r}: torch or onnx")
         if torch_threads is not None:

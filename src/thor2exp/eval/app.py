@@ -25,6 +25,7 @@ from typing import Any, Mapping
 from ..config import build_params, to_plain
 from ..errors import ConfigError, require_keys
 from ..runinfo import atomic_write_text, write_run_info
+from .decision import FITTED_FUSIONS
 from .evaluate import EvalParams
 from .library import LibraryPredictor, check_library_keys, descriptor_key_of, resolve_library_dir
 from .module import EvalModule, objects_from_records
@@ -35,7 +36,7 @@ __all__ = ["run_eval"]
 
 _APP_KEYS = ("paths", "dataset", "descriptor", "colornet", "hydra", "library", "cache_dir", "eval", "rules", "prepare",
              "prepare_workers", "batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method",
-             "progress", "expect_weights", "ablation", "vit", "vit_batch_size")
+             "progress", "expect_weights", "ablation", "vit", "vit_batch_size", "views_root")
 
 
 def _load_library(path: str | Path):
@@ -108,8 +109,14 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                                      prepare_workers=int(c.get("prepare_workers", 1)),
                                      progress=bool(c.get("progress", False)), strict=bool(params.strict),
                                      frames_per_unit=c.get("frames_per_unit", 64))
+    fit = None
+    if "thor2" in params.methods and params.fusion in FITTED_FUSIONS:  # from the library's validation rows only
+        from .validation import library_fit, resolve_views_root
+
+        fit = library_fit(lib, predictor, resolve_views_root(c.get("views_root"), c["library"]), colornet,
+                          str(c["cache_dir"]))
     module = EvalModule(predictor, objects, params, possible, predictor.max_layers,
-                        extra_excluded=summ["excluded_by_reason"], rule_info=rule_info, external=external)
+                        extra_excluded=summ["excluded_by_reason"], rule_info=rule_info, external=external, fit=fit)
 
     import lightning as L
 
