@@ -170,6 +170,13 @@ def aggregate() -> None:
     raise SystemExit(aggregate_main())
 
 
+def fusion_study() -> None:
+    """The fusion rules' evaluations of a sweep -> one table (thor2-fusion-study SWEEP_DIR). Plain argparse."""
+    from thor2exp.eval.fusion_study import main as study_main
+
+    raise SystemExit(study_main())
+
+
 @hydra.main(config_path=CONF_PATH, config_name="vit_app", version_base="1.3")
 def vit(cfg: DictConfig) -> None:
     """Train / evaluate the RGB-D ViT baseline on crops (thor2-vit, docs/vit.md)."""

@@ -247,7 +247,7 @@ def plot_fusion(fusion: Mapping[str, Any], path: Path) -> Path:
     fams = list(fusion.get("confidence", {}))
     ag = fusion.get("agreement")
     n_pan = len(fams) + (1 if ag else 0)
-    fig, axes = plt.subplots(1, max(n_pan, 1), figsize=(4.2 * max(n_pan, 1), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, max(n_pan, 1), figsize=(4.2 * max(n_pan, 1), 3.9), squeeze=False)
     for ax, f in zip(axes[0], fams):
         h = fusion["confidence"][f]
         e = np.asarray(h["edges"])
@@ -278,7 +278,7 @@ def plot_fusion(fusion: Mapping[str, Any], path: Path) -> Path:
         ax.set_ylabel("share of objects")
         orc = ag["All"]["All"]["oracle_accuracy"]
         ax.set_title("M1 / M2 agreement" + ("" if orc is None else f" (oracle {100 * orc:.1f} %)"), fontsize=9)
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=4, frameon=False)
     fig.tight_layout()
     return _save(fig, path)
 
