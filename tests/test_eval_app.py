@@ -3,6 +3,7 @@ process and as a subprocess, bad input, the LightningModule under trainer.test, 
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -218,8 +219,6 @@ def test_fitted_fusion_fits_on_the_librarys_validation_rows_only(setup, tmp_path
     """fusion_calibrated / fusion_percentile: the fit comes from the library's own validation rows (views_root from
     the train run folder, or given), is cached once per library and recorded in metrics.json; with the scenes'
     ground truth swapped (red_box <-> blue_slab) a fresh fit and every decision are unchanged."""
-    import csv
-
     from thor2exp.eval.app import run_eval
     from thor2exp.models.library import ModelLibrary
 
@@ -466,3 +465,31 @@ def test_multirun_ablations_and_sigint(setup, tmp_path):
         assert len(list((tmp_path / "o2").rglob("metrics.json"))) == 1
     else:
         assert not list((tmp_path / "o2").rglob("metrics.json")) and not list((tmp_path / "o2").rglob("*.tmp*"))
+
+
+def test_fusion_study_of_a_thor2_eval_sweep_as_subprocesses(setup, tmp_path):
+    """The fusion study (issue 22; its other tests: tests/test_fusion_study.py): thor2-eval -m over three rules on
+    the fixture's library, then thor2-fusion-study on the sweep folder: the replicate is the library, the table has
+    the three rules, and its numbers are the evaluations' own."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    sweep = tmp_path / "sweep"
+    p = subprocess.run([sys.executable, "-c", "from thor2exp.cli import evaluate; evaluate()", "-m",
+                        *eval_over(setup, "figures=false"), "ablation=thor2,fusion_product,fusion_calibrated",
+                        f"hydra.sweep.dir={sweep}"], env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    q = subprocess.run([sys.executable, "-c", "from thor2exp.cli import fusion_study; fusion_study()", str(sweep),
+                        "--require-reused"], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert q.returncode == 0, q.stderr[-3000:]
+    assert "1 replicate(s) (library " in q.stdout and "8 objects each" in q.stdout
+    for lab in ("max (paper)", "product", "calibrated", "THOR (M1 only)", "M2 only", "oracle (either right)"):
+        assert f"| {lab} |" in q.stdout
+    assert "| percentile |" not in q.stdout and "validation fit: m1 T = " in q.stdout
+    rows = list(csv.DictReader((sweep / "fusion_study.csv").read_text().splitlines()))
+    paper = {r["column"]: r for r in rows if r["row"] == "THOR2 max (paper)" and r["replicate"] == "mean"}
+    doc = json.loads((sweep / "0" / "metrics.json").read_text())  # job 0: ablation thor2
+    assert doc["settings"]["fusion"] == "final"
+    assert float(paper["All"]["accuracy"]) == pytest.approx(doc["methods"]["thor2"]["accuracy"]["All"]["All"]
+                                                            ["accuracy"])
+    oracle = {r["column"]: r for r in rows if r["row"] == "oracle (either right)" and r["replicate"] == "mean"}
+    assert float(oracle["All"]["accuracy"]) == pytest.approx(doc["fusion"]["oracle"]["All"]["All"]["accuracy"])

@@ -1,6 +1,7 @@
 """thor2-fusion-study: fabricated evaluation folders with known correctness -> known accuracies, McNemar p-values,
-oracle and refusals; and, end to end as subprocesses, the smoke experiment's library re-decided by every fusion
-rule with no retraining."""
+oracle and refusals; and, end to end as subprocesses (slow), the smoke experiment's library re-decided by every
+fusion rule with no retraining. The default suite's subprocess test of the study (a thor2-eval sweep of rules on
+one trained library) is in tests/test_eval_app.py, which holds that library's fixture."""
 
 from __future__ import annotations
 
@@ -122,9 +123,10 @@ def test_refusals(tmp_path, capsys):
 ALL_RULES = "thor2,fusion_product,fusion_calibrated,fusion_percentile,fusion_mean,fusion_per_set"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rules", [
-    "thor2,fusion_calibrated",  # the paper's rule and a fitted one (the other rules: tests/test_eval_app.py)
-    pytest.param(ALL_RULES, marks=pytest.mark.slow),  # ~130 s on a loaded 2-core machine
+    "thor2,fusion_calibrated",  # ~80 s on a loaded 2-core machine
+    ALL_RULES,  # ~130 s
 ])
 def test_smoke_library_redecided_by_every_rule_without_retraining(tmp_path, rules):
     """The study as a user runs it (docs/experiments.md): the experiment once, then one thor2-run sweep over the

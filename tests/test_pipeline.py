@@ -172,3 +172,19 @@ def test_no_object_unity_reuses_the_training_side():
     assert stable_hash(_training_describe(off)) == stable_hash(DescribeParams()) != stable_hash(off)
     tops2 = OmegaConf.to_container(_compose(["experiment=smoke", "ablation=tops2_no_delta"]).descriptor, resolve=True)
     assert stable_hash(_training_descriptor(tops2)) != stable_hash(base)  # Delta changes the training side
+
+
+@pytest.mark.parametrize("ablation", ["fusion_product", "fusion_calibrated", "fusion_percentile", "fusion_mean",
+                                      "fusion_per_set"])
+def test_fusion_ablations_reuse_the_library(ablation):
+    """The fusion study re-decides trained libraries: a fusion ablation changes only eval.fusion and the ablation
+    name, none of what thor2-run's library key, the ViT key or the descriptor caches hash."""
+    from omegaconf import OmegaConf
+
+    def plain(over):
+        return OmegaConf.to_container(_compose(["experiment=demo", *over]), resolve=True)
+
+    base, abl = plain([]), plain([f"ablation={ablation}"])
+    diff = {k for k in set(base) | set(abl) if base.get(k) != abl.get(k)}
+    assert diff == {"eval", "ablation"}
+    assert {k for k in base["eval"] if base["eval"][k] != abl["eval"][k]} == {"fusion"}

@@ -210,7 +210,7 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                 "views_root": str(views_root)}
     if vit is not None:  # only then: an evaluation without the ViT keeps its key
         eval_cfg.update(vit=vit["model_dir"], vit_batch_size=int(vit_cfg.get("eval_batch_size", 64)))
-    # eval-v2: metrics.json gained the fusion diagnostics and figures/ fusion.png (issue 22), so a finished
+    # eval-v2: metrics.json gained the fusion diagnostics and figures/fusion.png (issue 22), so a finished
     # evaluation of an earlier version is redone once (seconds; the library and the descriptors are reused).
     # views_root follows data_root, like the library: not part of the key
     eval_key = stable_hash("eval-v2", lib_key, seed, {k: v for k, v in eval_cfg.items()

@@ -141,9 +141,11 @@ def _save(folder: Path, key: str, fit: FusionFit) -> None:
     atomic_write_text(tmp / "fit.json", json.dumps({"key": key, "version": FIT_VERSION,
                                                     "temperature": dict(fit.temperature), "info": info},
                                                    indent=2, sort_keys=True))
+    if folder.exists():  # an unreadable or stale entry under this key (_load refused it): replace it
+        shutil.rmtree(folder, ignore_errors=True)
     try:
         os.replace(tmp, folder)
-    except OSError:  # another process wrote the same entry first: keep its (identical) result
+    except OSError:  # another process wrote the same entry just now: keep its (identical) result
         shutil.rmtree(tmp, ignore_errors=True)
 
 
