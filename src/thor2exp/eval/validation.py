@@ -10,8 +10,9 @@ validation rows. Per family, over all its models' validation predictions: the te
 (:func:`~thor2exp.eval.fusion.fit_temperature`) and the ascending top-1 confidences (the percentile reference).
 
 Computed once per library and rows: ``<cache_dir>/fusion_fit/<key>/`` (``fit.json``, ``confidences.npz``), ``key``
-= hash of every model's weights checksum (SHA-256 of ``weights.safetensors``), every set's validation rows (the
-training cache entry's key, the rows and their labels) and the fit settings. A retrained library (other weights)
+= hash of every model's weights checksum (SHA-256 of its loaded state dict: with ``bn_statistics=recalibrated`` the
+recalibrated BatchNorm statistics), every set's validation rows (the training cache entry's key, the rows and their
+labels) and the fit settings. A retrained library (other weights)
 or another split gets another entry; the same library evaluated again (another rule, another dataset) reuses it.
 """
 
@@ -59,12 +60,15 @@ def resolve_views_root(views_root: str | Path | None, library_arg: str | Path) -
     return Path(str(root))
 
 
-def weights_checksum(path: str | Path) -> str:
-    """SHA-256 of a weights file."""
+def weights_checksum(model: Any) -> str:
+    """SHA-256 over a loaded model's state dict (names, dtypes, shapes, bytes, in name order): the weights as they
+    predict, so BatchNorm statistics loaded from elsewhere (``bn_statistics=recalibrated``) give another checksum
+    than the trained ones."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
+    for name, t in sorted(model.state_dict().items()):
+        a = t.detach().cpu().contiguous().numpy()
+        h.update(f"{name}:{a.dtype}:{list(a.shape)};".encode())
+        h.update(a.tobytes())
     return h.hexdigest()
 
 
@@ -158,9 +162,7 @@ def library_fit(library: Any, predictor: Any, views_root: str | Path, colornet: 
     if missing:
         raise ConfigError(f"model library {library.root}: no {missing} models to fit the fusion on")
     models = sorted((k for k in library if k[0] in families), key=lambda k: (k[0], k[1], int(k[2])))
-    weights = [(f, vs, int(lay), weights_checksum(library[(f, vs, lay)].path
-                                                  / library[(f, vs, lay)].info.get("weights", "weights.safetensors")))
-               for f, vs, lay in models]
+    weights = [(f, vs, int(lay), weights_checksum(library[(f, vs, lay)].model)) for f, vs, lay in models]
     rows = []
     for (f, vs), data in sorted(sets.items()):
         val = data.datamodule.val_set
