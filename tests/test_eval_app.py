@@ -366,6 +366,7 @@ def test_every_ablation_composes(name):
               "fusion_percentile": lambda: cfg["eval"]["fusion"] == "percentile",
               "no_rule_codes": lambda: cfg["rules"]["mode"] == "none",
               "best_checkpoint": lambda: cfg["expect_weights"] == "best",
+              "bn_recalibration": lambda: cfg["bn_statistics"] == "recalibrated",
               "thor2": lambda: cfg["eval"]["fusion"] == "final" and len(cfg["eval"]["methods"]) == 3}
     assert expect[name]()
     assert set(expect) == set(ABLATIONS)
@@ -373,7 +374,7 @@ def test_every_ablation_composes(name):
 
 #: ablations that change only the evaluation (or test-time descriptors): they run with the library of ``setup``
 EVAL_ONLY = ("thor", "m2_only", "thor2", "fusion_per_set", "fusion_mean", "fusion_product", "fusion_calibrated",
-             "fusion_percentile", "no_rule_codes", "no_object_unity")
+             "fusion_percentile", "no_rule_codes", "no_object_unity", "bn_recalibration")
 #: the others need a library trained with their settings; the default suite trains one for these two (the
 #: colour-network ablations build real 16 / 64-level networks: slow)
 OWN_LIBRARY_FAST = ("tops2_no_delta", "best_checkpoint")
@@ -420,6 +421,8 @@ def test_ablation_runs_through_the_evaluation(setup, tmp_path, name):
     s, doc = _run_ablation(setup, name, tmp_path)
     methods = {"thor": ["thor"], "m2_only": ["m2_only"]}.get(name, ["thor", "m2_only", "thor2"])
     assert sorted(doc["methods"]) == sorted(methods)
+    if name == "bn_recalibration":  # the same library, its recorded recalibrated BatchNorm statistics
+        assert doc["bn_statistics"] == "recalibrated"
     if name == "no_object_unity":  # new test descriptors (a new cache entry), the library's key still fits
         meta = json.loads((Path(s["cache"]) / "meta.json").read_text())
         assert meta["config"]["describe"]["view"]["occlusion_flip"] is False
