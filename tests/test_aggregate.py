@@ -70,11 +70,16 @@ def test_two_seeds_give_mean_and_std(tmp_path, capsys):
 
 def test_ablations_are_rows(tmp_path):
     _job(tmp_path, 0, 1, ablation="thor2")
-    _job(tmp_path, 1, 1, ablation="fusion_per_set")
+    _job(tmp_path, 1, 1, ablation="fusion_per_set", acc={"thor2": 0.6})
     _job(tmp_path, 2, 1, ablation="thor")
-    labels = [label for label, _ in build_table(collect(tmp_path)).rows]
-    assert labels == ["THOR", "THOR", "M2 only", "THOR2", "THOR [fusion_per_set]", "M2 only [fusion_per_set]",
-                      "THOR2 [fusion_per_set]"]
+    _job(tmp_path, 3, 1, ablation="bn_recalibration", acc={"thor": 0.7, "m2_only": 0.7, "thor2": 0.7})
+    t = build_table(collect(tmp_path))
+    labels = [label for label, _ in t.rows]
+    # a fusion ablation changes THOR2 only: its THOR / M2 only rows equal the plain ones and are folded
+    assert labels == ["THOR", "THOR", "M2 only", "THOR2", "THOR [bn_recalibration]", "M2 only [bn_recalibration]",
+                      "THOR2 [bn_recalibration]", "THOR2 [fusion_per_set]"]
+    assert any("not repeated: M2 only [fusion_per_set], THOR [fusion_per_set]" in f for f in t.footer)
+    assert len(t.intervals) == len(t.rows)
 
 
 @pytest.mark.parametrize("field,value,named", [

@@ -153,21 +153,30 @@ def build_table(runs: Sequence[Run]) -> Table:
             [c for c in columns if c.startswith("shape:")]
     all_seeds = sorted({int(r.seed) for r in done})
     abl_order = sorted(by_abl, key=lambda a: (a not in _METHOD_ABLATIONS, a))
+    # an ablation's row that equals the plain row of its method seed by seed in every column (THOR and the ViT
+    # under a fusion ablation, which changes only THOR2) is not repeated; the footer names the folded rows
+    plain = {m: a for (m, a) in cells if a in _METHOD_ABLATIONS}
+    folded = [(m, a) for (m, a) in cells if a not in _METHOD_ABLATIONS and m in plain
+              and cells[(m, a)] == cells[(m, plain[m])]]
     rows = []
+    row_keys = []
     for abl in abl_order:
         for method in sorted({m for (m, a) in cells if a == abl},
                              key=lambda m: (_METHOD_ORDER.index(m) if m in _METHOD_ORDER else 99, m)):
+            if (method, abl) in folded:
+                continue
             c = cells[(method, abl)]
             rows.append((_row_label(method, abl), tuple(_mean_std(list(c.get(col, {}).values())) for col in order)))
+            row_keys.append((method, abl))
             have = set(c.get("All", {}))
             missing = [s for s in all_seeds if s not in have]
             if missing:
                 footer.append(f"{_row_label(method, abl)}: seed(s) {missing} missing (mean over {sorted(have)} only)")
+    if folded:
+        footer.append("rows equal seed by seed to the plain row of their method, not repeated: "
+                      + ", ".join(_row_label(m, a) for m, a in sorted(folded, key=lambda ma: (ma[1], ma[0]))))
     # the runs' own warnings (e.g. that the ViT row is a tiny ViT, not the paper's ViT-B/16), once each
     footer += [f"note {n}" for n in sorted({str(n) for r in done for n in (r.summary.get("notes") or [])})]
-    row_keys = [(method, abl) for abl in abl_order
-                for method in sorted({m for (m, a) in cells if a == abl},
-                                     key=lambda m: (_METHOD_ORDER.index(m) if m in _METHOD_ORDER else 99, m))]
     intervals, notes = pooled_intervals(done, row_keys, order, resamples=POOLED_RESAMPLES, seed=POOLED_SEED)
     footer += notes
     footer += _convergence_notes(done)
