@@ -25,11 +25,14 @@ eval:                      # thor2exp.eval.EvalParams
   mcnemar: [[thor, thor2], [vit, thor2]]  # exact McNemar tests between these method pairs (a pair with a method
                            # that is not evaluated, e.g. vit without vit=, is left out)
   ece_bins: 15
+  classes: library         # library: a dataset object of a class the library lacks is an error naming both
+                           # lists | subset: score the library's classes only (metrics + printout say which)
 rules:                     # THOR's rule codes (spec §6.6), thor2exp.eval.rules.resolve_rules
   mode: auto               # auto (the table if it covers every class, else derived) | table | derive | none
   table: uwis.yaml         # conf/rules/<name> or a path
   variant: compat          # compat (as published, scissors [14]) | corrected (scissors [4])
-  dimensions: procedural   # derive from: procedural (thor2exp.render.procedural) or a YAML class -> [x, y, z]
+  dimensions: library      # derive from: library (the extents the library recorded from its meshes, classes.json),
+                           # procedural (thor2exp.render.procedural) or a YAML class -> [x, y, z] (metres)
   procedural_seed: 0
   tolerance: 0.2           # the 20 % threshold
 expect_weights: null       # null | last | best: require the library's models to have these weights

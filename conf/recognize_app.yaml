@@ -15,7 +15,7 @@ rules:                     # THOR's rule codes, as thor2-eval's rules block (tho
   mode: auto               # auto | table | derive | none
   table: uwis.yaml
   variant: compat
-  dimensions: procedural
+  dimensions: library      # the extents the library recorded from its meshes (classes.json)
   procedural_seed: 0
   tolerance: 0.2
 workers: 1                 # describer worker processes (2 on a 2-core robot)

@@ -113,11 +113,12 @@ eval:
   conditions: [[environment, occlusion], [environment], [occlusion], [light], [category], [camera]]
   mcnemar: [[thor, thor2], [vit, thor2]]   # a pair with a method not evaluated (vit when vit.enabled=false) is left out
   ece_bins: 15
+  classes: library         # library (a class the library lacks is an error) | subset
 rules:
   mode: auto
   table: uwis.yaml
   variant: compat
-  dimensions: procedural
+  dimensions: library      # the extents the library recorded from its meshes (classes.json)
   procedural_seed: 0
   tolerance: 0.2
 expect_weights: null

@@ -94,10 +94,12 @@ def setup(tmp_path_factory):
             "scenes": scenes, "dims": _dims(base)}
 
 
-def eval_over(s, *extra, library=None):
+def eval_over(s, *extra, library=None, classes="subset"):
+    """thor2-eval's overrides over the fabricated set; its scenes hold a class the library lacks (mug), scored as
+    the subset the library knows unless ``classes="library"`` (the default of the app: an error)."""
     return [f"library={library or s['train_run']}", f"dataset.root={s['scenes']}", f"cache_dir={s['cache']}",
             s["grid"], "scenes_per_condition=1", "eval.bootstrap_resamples=200", f"rules.dimensions={s['dims']}",
-            *extra]
+            f"eval.classes={classes}", *extra]
 
 
 def test_eval_app_outputs_exclusions_and_reuse(setup, tmp_path, capsys):
@@ -113,6 +115,12 @@ def test_eval_app_outputs_exclusions_and_reuse(setup, tmp_path, capsys):
     # 4 frames x 3 objects; every mug is a dataset class the library does not know
     assert c["excluded_by_class"]["unknown_class"] == {"mug": 4}
     assert c["evaluated"] == 8 and c["excluded_by_reason"]["unknown_class"] == 4
+    # eval.classes=subset: the metrics and the printout say which classes were scored and which were not
+    assert doc["classes"] == {"policy": "subset", "library": ["red_box", "blue_slab"], "scored": ["red_box", "blue_slab"],
+                              "dataset": ["red_box", "blue_slab", "mug"], "not_in_library": {"mug": 4}}
+    assert ("classes: SUBSET (eval.classes=subset): scored 2 of the library's 2 classes ['red_box', 'blue_slab']; "
+            "dataset objects of classes the library lacks, not scored: {'mug': 4}") in out
+    assert f"rule codes: derived from the class extents in {setup['dims']} (0.2 tolerance" in out
     for m in doc["methods"].values():
         assert np.array(m["confusion"]).sum() == c["evaluated"]
         assert set(m["accuracy"]) >= {"All", "environment,occlusion", "environment"}
@@ -200,6 +208,74 @@ def test_missing_model_counted_or_strict_error(setup, tmp_path):
     assert "no_model" not in s["excluded"]
 
 
+def test_a_dataset_class_the_library_lacks_is_an_error_naming_both_lists(setup, tmp_path):
+    from thor2exp.eval.app import run_eval
+
+    # declared in dataset.yaml (generated scenes): refused before any descriptor is computed
+    cache = tmp_path / "cache"
+    shutil.copytree(setup["cache"] / "colornet", cache / "colornet")
+    with pytest.raises(ConfigError, match=r"the library lacks \['mug'\] \(dataset .*: \['red_box', 'blue_slab', "
+                                          r"'mug'\]; library: \['red_box', 'blue_slab'\]\).*eval.classes=subset"):
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"cache_dir={cache}", classes="library")), tmp_path / "r")
+    assert not any(p.name != "colornet" for p in cache.iterdir())  # nothing computed
+    # a dataset without a class file (real UW-IS): its objects tell, after the descriptors
+    real = make_scenes(tmp_path / "real", videos=(41,), frames=1)
+    (real / "dataset.yaml").write_text(yaml.safe_dump({"intrinsics": K.to_dict()}))
+    with pytest.raises(ConfigError, match=r"1 object\(s\) of class\(es\) the library lacks \{'mug': 1\} \(dataset "
+                                          r"classes \['blue_slab', 'mug', 'red_box'\]; library: \['red_box', 'blue_slab'\]"):
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"dataset.root={real}", classes="library")), tmp_path / "r2")
+    # an explicit dataset class list is checked the same way; aliases map a dataset name onto a library class
+    with pytest.raises(ConfigError, match=r"the library lacks \['mug'\]"):
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"dataset.root={real}", "dataset.classes=[red_box,mug]",
+                                                   classes="library")), tmp_path / "r3")
+    s = run_eval(compose_cfg("eval_app", eval_over(setup, f"dataset.root={real}", "+dataset.aliases.mug=blue_slab",
+                                                   "figures=false", classes="library")), tmp_path / "r4")
+    assert s["evaluated"] == 3 and "unknown_class" not in s["excluded"]
+    assert s["classes"]["policy"] == "library" and s["classes"]["not_in_library"] == {}
+    with pytest.raises(ConfigError, match=r"eval.classes='some': choose one of \['library', 'subset'\]"):
+        run_eval(compose_cfg("eval_app", eval_over(setup, classes="some")), tmp_path / "r5")
+
+
+def test_rule_codes_come_from_the_library_by_default(setup, tmp_path, capsys):
+    """rules.dimensions=library (the default): the extents thor2-train copied from the view library into
+    classes.json; a library without them is an error saying how to add them, and a rerun of thor2-train adds them
+    without retraining."""
+    from thor2exp.eval.app import run_eval
+    from thor2exp.models.app import run_train
+
+    over = [x for x in eval_over(setup, "figures=false") if not x.startswith("rules.dimensions=")]
+    classes = json.loads((setup["lib"] / "classes.json").read_text())
+    assert classes["class_names"] == ["red_box", "blue_slab"] and classes["extent_m"] == {}  # fabricated views: none
+    with pytest.raises(ConfigError, match=r"rules.dimensions=library: the model library records no extent for "
+                                          r"class\(es\) \['red_box', 'blue_slab'\] \(.*classes.json\).*thor2-train"):
+        run_eval(compose_cfg("eval_app", over), tmp_path / "r")
+    # the view library records the boxes' extents (as thor2-render does); thor2-train over the finished library
+    views, lib, cache = tmp_path / "views", tmp_path / "lib", tmp_path / "cache"
+    shutil.copytree(setup["base"] / "views", views)
+    shutil.copytree(setup["lib"], lib)
+    shutil.copytree(setup["cache"], cache)
+    doc = json.loads((views / "library.json").read_text())
+    extents = {"red_box": [0.12, 0.08, 0.06], "blue_slab": [0.12, 0.12, 0.04]}
+    for o in doc["objects"]:
+        o["extent_m"] = extents[o["name"]]
+    (views / "library.json").write_text(json.dumps(doc))
+    s = run_train(compose_cfg("train_app", [f"dataset.root={views}", f"cache_dir={cache}", f"library_dir={lib}",
+                                            setup["grid"], "progress=false", "train.epochs=2", "batch_size=16"]),
+                  tmp_path / "train")
+    assert s["trained"] == []  # nothing retrained
+    assert json.loads((lib / "classes.json").read_text())["extent_m"] == extents
+    capsys.readouterr()
+    res = run_eval(compose_cfg("eval_app", [x if not x.startswith(("library=", "cache_dir=")) else x for x in over]
+                               + [f"library={lib}", f"cache_dir={cache}"]), tmp_path / "r2")
+    out = capsys.readouterr().out
+    assert res["rules"] == f"derived:{lib / 'classes.json'}:tolerance=0.2"
+    # the same codes as the hand-written dimensions file of the other tests
+    assert f"rule codes: derived from the class extents in {lib / 'classes.json'} (0.2 tolerance, spec §6.6): " \
+           f"red_box [4], blue_slab [12, 22, 32]" in out
+    m = json.loads((tmp_path / "r2" / "metrics.json").read_text())
+    assert m["settings"]["rules"]["codes"] == {"blue_slab": [12, 22, 32], "red_box": [4]}
+
+
 def test_key_mismatch_and_empty_dataset(setup, tmp_path):
     from thor2exp.eval.app import run_eval
 
@@ -272,6 +348,13 @@ def test_subprocess_cli(setup, vit_run, tmp_path):
                           *eval_over(setup, "eval.fusoin=mean")], capture_output=True, text=True, env=env, cwd=ROOT,
                          timeout=120)
     assert bad.returncode != 0 and "fusoin" in bad.stderr
+    # the default eval.classes=library: a dataset class the library lacks is one line and exit 2
+    lacks = subprocess.run([sys.executable, "-c", "from thor2exp.cli import evaluate; evaluate()",
+                            *eval_over(setup, classes="library")], capture_output=True, text=True, env=env, cwd=ROOT,
+                           timeout=120)
+    assert lacks.returncode == 2, lacks.stderr[-2000:]
+    assert ("thor2-eval: config error: the dataset's classes are not the library's: the library lacks ['mug']"
+            in lacks.stderr.splitlines()[-2])
 
 
 @pytest.mark.parametrize("name", ABLATIONS)

@@ -62,8 +62,24 @@ def test_derivation_on_the_procedural_objects():
         for a in permutations((x * y, x * z, y * z)):
             assert cmp3(*a) in r.codes[name], name
     names = tuple(sorted(dims))
-    m, rules = resolve_rules({"mode": "auto"}, names)   # no table covers them -> derived
-    assert rules.source.startswith("derived") and m.shape == (16, len(RETURN_CODES))
+    m, rules = resolve_rules({"mode": "auto", "dimensions": "procedural"}, names)   # no table covers them -> derived
+    assert rules.source == "derived:procedural(seed=0):tolerance=0.2" and m.shape == (16, len(RETURN_CODES))
+    # the default: the extents the model library recorded from its meshes (classes.json); the procedural objects'
+    # recorded extents (the renderer's posed_extent) are their procedural dimensions, so the codes are the same
+    from thor2exp.render.library import posed_extent
+    from thor2exp.render.procedural import procedural_objects
+
+    recorded = {o.name: posed_extent(o.load().vertices, o.load().triangles, o.hpr, o.scale)
+                for o in procedural_objects(0)}
+    assert recorded == {k: pytest.approx(list(v), abs=1e-6) for k, v in dims.items()}
+    m3, rules3 = resolve_rules({"mode": "auto"}, names, library_dimensions=recorded, library_source="lib/classes.json")
+    assert rules3.source == "derived:lib/classes.json:tolerance=0.2" and rules3.codes == rules.codes
+    assert (m3 == m).all()
+    with pytest.raises(ConfigError, match=r"rules.dimensions=library: the model library records no extent for "
+                                          r"class\(es\) \['apple_red'\] \(lib/classes.json\)"):
+        resolve_rules({"mode": "auto"}, names, library_dimensions={k: v for k, v in recorded.items()
+                                                                   if k != "apple_red"},
+                      library_source="lib/classes.json")
     m2, rules2 = resolve_rules({"mode": "auto"}, ("mug", "bowl"))   # the UW-IS table covers these
     assert rules2.source == "table:uwis.yaml#compat"
     assert resolve_rules({"mode": "none"}, names) == (None, None)

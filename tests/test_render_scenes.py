@@ -213,6 +213,21 @@ def test_video_plans_are_seeded_and_suffix_duplicates(scene_objects):
     assert all(len(pl.objects) == 4 for pl in no_dup)
 
 
+def test_categories_auto_are_the_object_sets_and_every_object_needs_one(scene_objects):
+    from thor2exp.render.scenes import scene_categories
+
+    p = small_params(categories="auto")
+    assert p.categories == "auto" and scene_categories(scene_objects, p) == ("kitchen", "food", "tools")
+    tools = [o for o in scene_objects if o.category == "tools"]
+    assert [pl.video for pl in plan_videos(tools, p)] == [50, 185]   # only tools videos: the set has no other
+    odd = dataclasses.replace(tools[0], category="user")
+    with pytest.raises(ConfigError, match=r"scenes.categories=auto: object\(s\) \[\"ball_orange \('user'\)\"\] have no "
+                                          r"UW-IS category.*`category:` in the mesh manifest"):
+        plan_videos(tools[1:] + [odd], p)
+    with pytest.raises(ConfigError, match=r"scenes.categories='kitchen': a list of values among .* or auto"):
+        small_params(categories="kitchen")
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # Occlusion levels hold for the recorded fractions
 

@@ -261,6 +261,14 @@ def test_library_layout_determinism_and_resume(tmp_path):
     assert [o["name"] for o in lib["objects"]] == ["can_a", "box_b"] and lib["objects"][1]["class_id"] == 1
     assert lib["objects"][0]["mesh"] == "meshes/can_a/textured.obj" and lib["lighting"] == {"mode": "unlit"}
     assert lib["camera"]["fx"] == pytest.approx(40 / math.tan(math.radians(20)))
+    # each object's extent in the pose it was rendered in (metres): the can as modelled, the box turned by h = 30°
+    c30, s30 = math.cos(math.radians(30)), math.sin(math.radians(30))
+    assert lib["objects"][0]["extent_m"] == pytest.approx([0.08, 0.08, 0.12], abs=2e-3)  # 24-gon: within 1 mm
+    assert lib["objects"][1]["extent_m"] == pytest.approx([0.1 * c30 + 0.05 * s30, 0.1 * s30 + 0.05 * c30, 0.15],
+                                                          abs=1e-6)
+    from thor2exp.data.synthetic import SyntheticLibrary
+
+    assert SyntheticLibrary(root).extents == {o["name"]: tuple(o["extent_m"]) for o in lib["objects"]}
     for o in ("can_a", "box_b"):
         assert json.loads((root / "views" / o / "COMPLETE").read_text())["n_views"] == 9
     import cv2
@@ -357,3 +365,20 @@ def test_worker_reports_dataset_errors_as_data(tmp_path):
                  str(tmp_path / "views" / "gone"), ((30, 0),), 1)
     n, err = _render_task(task)
     assert n == 0 and err[0].endswith("gone/textured.obj") and "missing" in err[1]
+
+
+def test_library_reader_checks_the_recorded_extents(tmp_path):
+    from thor2exp.data.synthetic import SyntheticLibrary
+    from thor2exp.errors import DatasetError
+
+    root = tmp_path / "a"
+    render_view_library(_objects(), root, ViewSphereParams(**SMALL), workers=1, progress=False)
+    lib = json.loads((root / "library.json").read_text())
+    lib["objects"][1]["extent_m"] = [0.1, -0.05, 0.15]
+    (root / "library.json").write_text(json.dumps(lib))
+    with pytest.raises(DatasetError, match=r"objects\[1\].extent_m is \[0.1, -0.05, 0.15\]; expected three positive"):
+        SyntheticLibrary(root)
+    for o in lib["objects"]:  # a library rendered before the extents were recorded: none, not an error
+        del o["extent_m"]
+    (root / "library.json").write_text(json.dumps(lib))
+    assert SyntheticLibrary(root).extents == {}

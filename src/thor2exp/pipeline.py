@@ -4,8 +4,12 @@ Each stage is a plain call of its own app function with a sub-config cut from th
 into a numbered sub-folder of the run folder:
 
 1. ``01_colornet``  the Mapper colour network (colour-network cache: content key);
-2. ``02_render``    the training views (and, ``render_job=both``, our cluttered scenes); COMPLETE markers resume;
-3. ``03_prepare_views`` / ``04_prepare_scenes``  descriptor caches (content keys, shared between seeds);
+2. ``02_render``    the training views (and, ``render_job=both``, our cluttered scenes of the same objects;
+   ``render_job=auto``: the scenes only when the evaluation dataset is this run's scenes folder
+   ``<data_root>/scenes``); COMPLETE markers resume;
+3. ``03_prepare_views`` / ``04_prepare_scenes``  descriptor caches (content keys, shared between seeds); the
+   evaluation dataset's class list defaults to the view library's (``dataset.classes: null``), and a dataset that
+   declares classes the library lacks is refused here, before any descriptor is computed (``eval.classes``);
 4. ``05_train``     the M1 / M2 library in ``<data_root>/library/<key>/seed<seed>``: ``key`` hashes everything the
    weights depend on (objects, view sphere, descriptor, colour network, model, recipe, split, families, view sets,
    layers, batch size); finished model folders are skipped by ``run_train`` itself;
@@ -20,6 +24,7 @@ into a numbered sub-folder of the run folder:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
@@ -40,7 +45,7 @@ _TRAIN_STAGE_KEYS = ("family", "view_set", "layers", "batch_size", "num_workers"
                      "jobs")
 _EVAL_STAGE_KEYS = ("batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method")
 _VIT_STAGE_KEYS = ("enabled", "model", "view_set", "crops", "train", "trainer", "batch_size", "eval_batch_size")
-RENDER_JOBS = ("both", "views")
+RENDER_JOBS = ("both", "views", "auto")
 
 
 def flatten_accuracy(metrics: Mapping[str, Any]) -> dict[str, dict[str, float | None]]:
@@ -148,18 +153,44 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         timings[name] = round(time.perf_counter() - t0, 3)
         return out
 
+    # The evaluation's class list = the library's = render.objects' names (thor2-eval defaults to the same, so
+    # stage 04 and the evaluation share one descriptor cache entry); a dataset declaring classes the library
+    # lacks is refused now, before anything is rendered or computed.
+    from .config import build_params, user_path
+    from .eval.app import dataset_with_library_classes
+    from .render.objects import ObjectSetParams, load_object_set
+
+    objects_params = build_params(ObjectSetParams, (c.get("render") or {}).get("objects") or {}, "render.objects")
+    if objects_params.manifest is not None:
+        objects_params = dataclasses.replace(objects_params, manifest=user_path(objects_params.manifest,
+                                                                                "render.objects.manifest"))
+    library_classes = tuple(o.name for o in load_object_set(objects_params))
+    eval_dataset, _ = dataset_with_library_classes(dataset, library_classes, str((c.get("eval") or {}).get(
+        "classes", "library")))
+    render_job = c["render_job"]
+    if render_job == "auto":  # our scenes only when they are what gets evaluated
+        own = Path(str(dataset["root"])).absolute() == scenes_root.absolute()
+        render_job = "both" if own else "views"
+        print(f"render_job=auto: the evaluation dataset {dataset['root']} is "
+              + ("this run's scenes folder: rendering the training views and the scenes of the same objects" if own
+                 else "not this run's scenes folder: rendering the training views only"), flush=True)
     colornet = stage("01_colornet", run_colornet, {
         "colornet": c.get("colornet"), "cache_dir": str(cache_dir / "colornet"), "plot": True,
         "workers": workers, "progress": progress})
     render = stage("02_render", run_render, {
-        "job": c["render_job"], "views_root": str(views_root), "scenes_root": str(scenes_root), "workers": workers,
+        "job": render_job, "views_root": str(views_root), "scenes_root": str(scenes_root), "workers": workers,
         "progress": progress, "overwrite": False, "contact": c.get("contact") or {}, "render": c.get("render") or {}})
     common = {"descriptor": c.get("descriptor"), "colornet": c.get("colornet"), "cache_dir": str(cache_dir),
               "workers": workers, "shard": None, "strict": False, "verify": "checksum", "assemble_only": False,
               "progress": progress}
     views = stage("03_prepare_views", run_prepare, dict(common, dataset={
         "_target_": "thor2exp.data.synthetic.SyntheticLibrary", "root": str(views_root)}))
-    scenes = stage("04_prepare_scenes", run_prepare, dict(common, dataset=dataset))
+    from .data.synthetic import SyntheticLibrary
+
+    if tuple(SyntheticLibrary(views_root, require_complete=False).classes) != library_classes:
+        raise ConfigError(f"{views_root}: the view library's classes differ from render.objects' "
+                          f"{list(library_classes)}; render into another data_root")
+    scenes = stage("04_prepare_scenes", run_prepare, dict(common, dataset=eval_dataset))
 
     ts = dict(c["train_stage"])
     render_cfg = c.get("render") or {}
@@ -237,6 +268,8 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         "accuracy": flatten_accuracy(metrics),
         "shape_groups": shape_group_accuracy(metrics, groups) if groups else {},
         "counts": metrics["counts"],
+        "rules": _rules_line((metrics.get("settings") or {}).get("rules") or {}, metrics["class_names"]),
+        "classes": metrics.get("classes"),
         "vit": None if vit is None else {"key": vit["key"], "dir": vit["model_dir"], "trained": vit.get("trained"),
                                          "val_acc": (vit.get("metrics") or {}).get("val/acc")},
         "notes": [f"{m}: {info['note']}" for m, info in sorted((metrics.get("external") or {}).items())
@@ -251,6 +284,15 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     atomic_write_text(run_dir / "run_summary.json", json.dumps(summary, indent=2, sort_keys=True, default=str))
     print(_report(summary, run_dir), flush=True)
     return summary
+
+
+def _rules_line(rules: Mapping[str, Any], class_names) -> str:
+    """metrics.json's rule settings as thor2-eval prints them (which codes, from where)."""
+    from .eval.rules import RuleCodes, describe_rules
+
+    rc = None if not rules.get("source") else RuleCodes({k: tuple(v) for k, v in (rules.get("codes") or {}).items()},
+                                                         str(rules["source"]))
+    return describe_rules(rc, str(rules.get("mode", "none")), class_names)[len("rule codes: "):]
 
 
 def _pct(x: Any) -> str:
@@ -268,6 +310,14 @@ def _report(s: Mapping[str, Any], run_dir: Path) -> str:
         lines.append(f"{m:<10} All {_pct(row.get('All'))} %{extra}")
     for note in s.get("notes") or []:
         lines.append(f"note               {note}")
+    lines.append(f"rule codes         {s.get('rules')}")
+    cls = s.get("classes") or {}
+    if cls:
+        scored = cls.get("scored") or []
+        lines.append(f"classes            {'SUBSET (eval.classes=subset): ' if cls.get('policy') == 'subset' else ''}"
+                     f"scored {len(scored)} of the library's {len(cls.get('library') or [])} classes {scored}"
+                     + (f"; not in the library, not scored: {cls['not_in_library']}" if cls.get("not_in_library")
+                        else ""))
     lines += [f"reused stages      {', '.join(s['stages_reused']) or 'none'}", f"run folder         {run_dir}",
               "seconds            " + ", ".join(f"{k}={v:.1f}" for k, v in s["seconds"].items())]
     return "\n".join(lines)

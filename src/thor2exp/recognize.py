@@ -214,7 +214,8 @@ class Recognizer:
         from .data.datamodules import describe_params
         from .describer import FrameDescriber
         from .eval.evaluate import EvalParams
-        from .eval.library import LibraryPredictor, descriptor_key_of, library_keys, resolve_library_dir
+        from .eval.library import (LibraryPredictor, descriptor_key_of, library_dimensions, library_keys,
+                                   resolve_library_dir)
         from .eval.rules import resolve_rules
         from .models.library import ModelLibrary
 
@@ -253,7 +254,8 @@ class Recognizer:
                 if palette.key != ck:
                     raise ConfigError(f"the colour network at {palette.key} is not the library's {ck}")
         dparams = describe_params(desc)
-        possible, _ = resolve_rules(rules, predictor.class_names)
+        possible, _ = resolve_rules(rules, predictor.class_names,
+                                    **library_dimensions(lib.root, tuple(predictor.class_names)))
         describer = FrameDescriber(dparams, palette, workers=workers, start_method=start_method)
         return cls(describer, predictor, params, possible)
 

@@ -56,6 +56,7 @@ __all__ = [
     "check_filter",
     "READER_TARGETS",
     "build_reader",
+    "declared_classes",
 ]
 
 
@@ -407,6 +408,27 @@ READER_TARGETS = {
     "ycb_real": "thor2exp.data.ycb:YCBRealReader",
     "synthetic": "thor2exp.data.synthetic:SyntheticLibrary",
 }
+
+
+def declared_classes(cfg: Mapping[str, Any] | Any) -> tuple[str, ...] | None:
+    """The class list a dataset config declares before any frame is read: its ``classes`` when given, else what
+    the reader's dataset declares on disk (``<root>/dataset.yaml`` of generated scenes), else None (the classes
+    are those of the dataset's objects, known once they are read)."""
+    import importlib
+
+    from ..config import to_plain
+
+    cfg = dict(to_plain(cfg) or {})
+    if cfg.get("classes") is not None:
+        return tuple(str(c) for c in cfg["classes"])
+    target = cfg.get("_target_")
+    by_path = {v.replace(":", "."): v for v in READER_TARGETS.values()}
+    spec = READER_TARGETS.get(target) or by_path.get(target)
+    if spec is None or cfg.get("root") in (None, "", "???"):
+        return None
+    module, name = spec.split(":")
+    fn = getattr(getattr(importlib.import_module(module), name), "declared_classes", None)
+    return None if fn is None else fn(cfg["root"])
 
 
 def build_reader(cfg: Mapping[str, Any] | Any) -> Any:

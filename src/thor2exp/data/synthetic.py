@@ -48,7 +48,9 @@ class LibraryObject:
     """One object of the library (an entry of ``library.json``'s ``objects``).
 
     ``name`` is the folder name under ``views/`` and the class name; ``class_id`` its position; ``hpr_deg`` the
-    Panda3D-style (h, p, r) orientation it was rendered with (spec §1.1, Appendix A); ``scale`` the mesh scale.
+    Panda3D-style (h, p, r) orientation it was rendered with (spec §1.1, Appendix A); ``scale`` the mesh scale;
+    ``extent_m`` the AABB extent (x, y, z) in metres of the mesh in that pose (``None`` in libraries rendered
+    before the renderer recorded it).
     """
 
     name: str
@@ -57,6 +59,7 @@ class LibraryObject:
     hpr_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     scale: float = 1.0
     class_name: str = ""
+    extent_m: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,9 +179,15 @@ class SyntheticLibrary:
             hpr = o.get("hpr_deg", [0, 0, 0])
             if not isinstance(hpr, (list, tuple)) or len(hpr) != 3:
                 raise DatasetError(path, f"{where}.hpr_deg must be three numbers (h, p, r) in degrees")
+            ext = o.get("extent_m")
+            if ext is not None:
+                if (not isinstance(ext, list) or len(ext) != 3 or any(isinstance(x, bool) or not isinstance(x, (
+                        int, float)) or not math.isfinite(x) or x <= 0 for x in ext)):
+                    raise DatasetError(path, f"{where}.extent_m is {ext!r}; expected three positive numbers (metres)")
+                ext = tuple(float(x) for x in ext)
             try:
                 out.append(LibraryObject(name, i, str(o.get("mesh", "")), tuple(float(x) for x in hpr),
-                                         float(o.get("scale", 1.0)), str(o.get("class", name))))
+                                         float(o.get("scale", 1.0)), str(o.get("class", name)), ext))
             except (TypeError, ValueError) as e:
                 raise DatasetError(path, f"{where} is malformed: {e}") from None
         names = [o.name for o in out]
@@ -212,6 +221,12 @@ class SyntheticLibrary:
     def classes(self) -> tuple[str, ...]:
         """Class names in class-id order (``class`` key of an object when given, else its ``name``)."""
         return tuple(o.class_name or o.name for o in self.objects)
+
+    @property
+    def extents(self) -> dict[str, tuple[float, float, float]]:
+        """Class name -> the AABB extent (x, y, z) in metres of its mesh in the rendered pose (``extent_m`` of
+        ``library.json``), for the objects that record one."""
+        return {o.class_name or o.name: o.extent_m for o in self.objects if o.extent_m is not None}
 
     @property
     def object_names(self) -> tuple[str, ...]:

@@ -272,6 +272,8 @@ class UWISReader(FrameReader):
         o = self._opts
         classes = o["classes"] if o["classes"] is not None else meta.get("classes", UWIS_CLASSES)
         ignored = o["ignored"] if o["ignored"] is not None else meta.get("ignored_classes", UWIS_NEVER_EVALUATED)
+        if o["ignored"] is None and o["classes"] is not None and isinstance(ignored, (list, tuple)):
+            ignored = [c for c in ignored if c not in set(classes)]  # a default never-evaluated name given as a class
         for key, val in (("classes", classes), ("ignored_classes", ignored)):
             if not isinstance(val, (list, tuple)) or not all(isinstance(c, str) for c in val):
                 raise DatasetError(path, f"`{key}` must be a list of class names")
@@ -302,6 +304,21 @@ class UWISReader(FrameReader):
     @property
     def classes(self) -> tuple[str, ...]:
         return self.class_map.classes
+
+    @staticmethod
+    def declared_classes(root: str | Path) -> tuple[str, ...] | None:
+        """The class list ``<root>/dataset.yaml`` declares (our generated scenes), or None (real UW-IS data has no
+        class file: its classes are those of its objects). Read without scanning the frames."""
+        path = Path(root) / "dataset.yaml"
+        if not path.is_file():
+            return None
+        meta = read_yaml(path, error=DatasetError)
+        classes = meta.get("classes") if isinstance(meta, dict) else None
+        if classes is None:
+            return None
+        if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
+            raise DatasetError(path, "`classes` must be a list of class names")
+        return tuple(classes)
 
     @property
     def generated(self) -> bool:

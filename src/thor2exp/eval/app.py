@@ -26,12 +26,12 @@ from ..config import build_params, to_plain
 from ..errors import ConfigError, require_keys
 from ..runinfo import atomic_write_text, write_run_info
 from .evaluate import EvalParams
-from .library import LibraryPredictor, check_library_keys, descriptor_key_of, resolve_library_dir
+from .library import LibraryPredictor, check_library_keys, descriptor_key_of, library_dimensions, resolve_library_dir
 from .module import EvalModule, objects_from_records
 from .outputs import format_table, write_outputs
-from .rules import resolve_rules
+from .rules import describe_rules, resolve_rules
 
-__all__ = ["run_eval"]
+__all__ = ["run_eval", "dataset_with_library_classes", "check_dataset_objects", "describe_classes"]
 
 _APP_KEYS = ("paths", "dataset", "descriptor", "colornet", "hydra", "library", "cache_dir", "eval", "rules", "prepare",
              "prepare_workers", "batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method",
@@ -75,6 +75,8 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
 
     from ..data.datamodules import EvalDataModule
 
+    lib_classes = tuple(predictor.class_names)
+    dataset, declared = dataset_with_library_classes(dataset, lib_classes, params.classes)
     colornet = c.get("colornet") or None
     if "m2" in params.families and colornet is None:
         raise ConfigError("methods with M2 (m2_only, thor2) need TOPS2: keep a colour network (colornet=default)")
@@ -88,6 +90,7 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         report = dm.prepare_report
     dm.setup("predict")
     summ = dm.summary()
+    class_info = check_dataset_objects(dm, lib_classes, declared, params.classes)
     if not dm.records:
         raise ConfigError(f"the evaluation dataset {dataset.get('root')} gave no objects with descriptors "
                           f"(excluded: {summ['excluded_by_reason'] or 'none'}; cache {summ['cache']}); nothing to "
@@ -95,7 +98,7 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     eval_where = str(dm.entry.path)
     keys = check_library_keys(lib, params.families, descriptor_key_of(dm.entry.meta["config"]["describe"]),
                               dm.entry.meta.get("upstream"), eval_where)
-    possible, rules = resolve_rules(c.get("rules"), predictor.class_names)
+    possible, rules = resolve_rules(c.get("rules"), predictor.class_names, **library_dimensions(lib.root, lib_classes))
     rule_info = {"mode": (c.get("rules") or {}).get("mode", "auto"), **(rules.to_dict() if rules else {})}
     objects = objects_from_records(dm.records)
     external = {}
@@ -121,6 +124,8 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     if trainer.interrupted or res is None:
         raise KeyboardInterrupt("thor2-eval was interrupted before the decision; nothing was written")
     res.metrics["keys"] = keys
+    class_info["scored"] = [n for n in lib_classes if n in {res.objects[int(r)].class_name for r in res.rows}]
+    res.metrics["classes"] = class_info
     res.metrics["library"] = str(lib.root)
     res.metrics["cache"] = eval_where
     reader = dm.stage().reader() if c.get("figures", True) and int(c.get("scenes_per_condition", 2)) > 0 else None
@@ -138,8 +143,85 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                                                        "units_reused": report.units_reused,
                                                        "units_total": report.units_total},
                "accuracy": {m: d["accuracy"]["All"]["All"]["accuracy"] for m, d in res.metrics["methods"].items()},
+               "rules": None if rules is None else rules.source, "classes": class_info,
                "files": paths, "seconds": {"total": round(time.perf_counter() - t0, 3),
                                            "decide": round(time.perf_counter() - t1, 3)}}
     atomic_write_text(run_dir / "eval_summary.json", json.dumps(summary, indent=2, sort_keys=True, default=str))
     print(format_table(res.metrics), flush=True)
+    print(describe_rules(rules, rule_info["mode"], lib_classes), flush=True)
+    print(describe_classes(class_info), flush=True)
     return summary
+
+
+def dataset_with_library_classes(dataset: Mapping[str, Any], lib_classes: tuple[str, ...], policy: str
+                                 ) -> tuple[dict[str, Any], tuple[str, ...] | None]:
+    """The dataset config with its class list defaulting to the library's (``classes: null`` -> the library's,
+    so the reader maps every object onto the library's classes), and the class list the dataset itself declares
+    (its ``classes``, or ``dataset.yaml``'s; None when only its objects can tell).
+
+    A declared class that the library lacks (after the dataset's aliases) raises :class:`ConfigError` naming both
+    lists, before any descriptor is computed, with ``policy="library"`` (``eval.classes``); with ``subset`` it is
+    kept in the reader's list after the library's, so its objects are read, described and listed as
+    ``unknown_class`` in predictions.csv (the evaluation scores the library's classes only)."""
+    from ..data.frames import ClassMap, declared_classes
+    from ..errors import UnknownClass
+
+    out = dict(dataset)
+    declared = declared_classes(out)
+    lacking: list[str] = []
+    if declared is not None:
+        try:
+            cmap = ClassMap(lib_classes, dict(out.get("aliases") or {}),
+                            tuple(c for c in (out.get("ignored") or ()) if c not in lib_classes))
+        except ConfigError:
+            cmap = None  # a bad alias table: the reader names it
+        for name in declared if cmap is not None else ():
+            try:
+                cmap.resolve(name)
+            except UnknownClass:
+                lacking.append(name)
+    if lacking and policy == "library":
+        raise ConfigError(
+            f"the dataset's classes are not the library's: the library lacks {lacking} (dataset "
+            f"{dataset.get('root')}: {list(declared)}; library: {list(lib_classes)}); train a library with "
+            f"them, map them with dataset.aliases, or score only the library's classes with eval.classes=subset")
+    if out.get("classes") is None:
+        out["classes"] = list(lib_classes) + lacking
+    return out, declared
+
+
+def check_dataset_objects(dm: Any, lib_classes: tuple[str, ...], declared: tuple[str, ...] | None, policy: str
+                          ) -> dict[str, Any]:
+    """Which dataset objects have a class the library lacks (the reader's ``unknown_class`` skips that name a
+    class, and records of classes outside the library): an error naming them and both lists with
+    ``policy="library"``; with ``subset`` they stay excluded and the returned record (metrics.json ``classes``)
+    names them."""
+    lacking: dict[str, int] = {}
+    for ex in dm.excluded:
+        if ex.reason == "unknown_class" and ex.class_name:
+            lacking[ex.class_name] = lacking.get(ex.class_name, 0) + int(ex.count)
+    for r in dm.records:
+        if r.class_name not in lib_classes:
+            lacking[r.class_name] = lacking.get(r.class_name, 0) + 1
+    lacking = dict(sorted(lacking.items()))
+    seen = sorted({r.class_name for r in dm.records} | set(lacking))
+    if lacking and policy == "library":
+        n = sum(lacking.values())
+        raise ConfigError(
+            f"the dataset's classes are not the library's: {n} object(s) of class(es) the library lacks {lacking} "
+            f"(dataset classes {list(declared) if declared is not None else seen}; library: {list(lib_classes)}); "
+            f"train a library with them, map them with dataset.aliases, or score only the library's classes with "
+            f"eval.classes=subset")
+    return {"policy": policy, "library": list(lib_classes), "dataset": list(declared) if declared is not None else seen,
+            "not_in_library": lacking}
+
+
+def describe_classes(info: Mapping[str, Any]) -> str:
+    """One line saying which classes were scored (printed by thor2-eval; ``eval.classes=subset`` says so)."""
+    lib, scored = list(info["library"]), list(info.get("scored") or [])
+    if info["policy"] == "subset":
+        lacking = info.get("not_in_library") or {}
+        return (f"classes: SUBSET (eval.classes=subset): scored {len(scored)} of the library's {len(lib)} classes "
+                f"{scored}; dataset objects of classes the library lacks, not scored: {lacking or 'none'}")
+    return f"classes: the library's {len(lib)} classes {lib}; objects scored in {len(scored)} of them"
+

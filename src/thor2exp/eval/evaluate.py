@@ -29,9 +29,11 @@ from .decision import (FAMILIES, FUSIONS, METHODS, DecisionPlan, FamilyDecision,
 
 __all__ = ["EvalParams", "ObjectInfo", "EvalPlan", "EvalResult", "ExternalMethod", "EXTERNAL_METHODS", "plan_views",
            "plan_evaluation", "predict_batch",
-           "finish_evaluation", "evaluate_arrays", "LAYER_SOURCES"]
+           "finish_evaluation", "evaluate_arrays", "LAYER_SOURCES", "CLASS_POLICIES"]
 
 LAYER_SOURCES = ("view", "max")
+#: ``eval.classes``: how a dataset object of a class the library lacks is treated (:class:`EvalParams`)
+CLASS_POLICIES = ("library", "subset")
 #: methods that come from outside the descriptor path (:class:`ExternalMethod`); they may appear in ``eval.mcnemar``
 #: (a pair with a method that is not evaluated is left out).
 EXTERNAL_METHODS = ("vit",)
@@ -50,6 +52,9 @@ class EvalParams:
     strict: a missing (family, view set, L) model raises instead of being counted as ``no_model``.
     seed, bootstrap_resamples: the bootstrap intervals. conditions: the condition groups (tag keys).
     mcnemar: method pairs to test. ece_bins: bins of the calibration error.
+    classes: ``library`` (a dataset object whose class the library lacks is an error naming the difference; the
+        thor2-eval app checks it) | ``subset`` (such objects are excluded as ``unknown_class``, and the metrics
+        say which classes were scored).
     """
 
     methods: tuple[str, ...] = METHODS
@@ -61,8 +66,12 @@ class EvalParams:
     conditions: tuple[tuple[str, ...], ...] = M.DEFAULT_CONDITIONS
     mcnemar: tuple[tuple[str, str], ...] = (("thor", "thor2"),)
     ece_bins: int = 15
+    classes: str = "library"
 
     def __post_init__(self) -> None:
+        if self.classes not in CLASS_POLICIES:
+            raise ConfigError(f"eval.classes={self.classes!r}: choose one of {list(CLASS_POLICIES)} (library: every "
+                              f"dataset object's class must be a library class; subset: score only those that are)")
         object.__setattr__(self, "methods", tuple(self.methods))
         object.__setattr__(self, "conditions", tuple(tuple(c) for c in self.conditions))
         object.__setattr__(self, "mcnemar", tuple(tuple(p) for p in self.mcnemar))

@@ -23,7 +23,7 @@ from ..errors import ConfigError
 from ..hashing import stable_hash
 
 __all__ = ["LibraryPredictor", "run_requests", "make_pool", "resolve_library_dir", "descriptor_key_of", "library_keys",
-           "check_library_keys"]
+           "check_library_keys", "library_dimensions"]
 
 
 def resolve_library_dir(path: str | Path) -> Path:
@@ -234,3 +234,18 @@ def check_library_keys(library: Any, families: tuple[str, ...], eval_descriptor_
                               f"{ck} but the evaluation cache ({eval_where}) has colornet key {eval_colornet_key}")
         out[f] = {"descriptor_key": dk, "colornet_key": ck}
     return out
+
+
+def library_dimensions(library_dir: Path, lib_classes: tuple[str, ...]) -> dict[str, Any]:
+    """``resolve_rules``' library arguments: the class extents the library recorded (``classes.json``; none for a
+    library trained before they were recorded) and the file they came from."""
+    from ..models.library import CLASSES_JSON, read_classes_json
+
+    path = Path(library_dir) / CLASSES_JSON
+    doc = read_classes_json(library_dir)
+    if doc is None:
+        return {"library_dimensions": {}, "library_source": f"{path} is missing"}
+    if list(doc["class_names"]) != list(lib_classes):
+        raise ConfigError(f"{path}: lists the classes {doc['class_names']}, but the library's models have "
+                          f"{list(lib_classes)}; rerun thor2-train on this library to rewrite it")
+    return {"library_dimensions": {k: tuple(v) for k, v in doc["extent_m"].items()}, "library_source": str(path)}

@@ -12,6 +12,9 @@
   similarity is not transitive, so a borderline object (areas a ≈ b ≈ c but a ≉ c, e.g. a mug) gets two, as
   THOR's mug [0, 11, 21, 31] and pitcher_base [11, 21, 31, 4] do. THOR's table is hand-made and is not
   reproduced everywhere (tennis_ball is listed as [12, 22, 32], a ball derives [0]).
+* Where the dimensions come from (``rules.dimensions``): ``library`` (default) = the extents the model library
+  recorded from its meshes in the pose they were rendered in (``classes.json``, from the view library's
+  ``extent_m``), so a user's own meshes need no hand-written file; ``procedural``; or a YAML ``class: [x, y, z]``.
 * ``mode=none``: no rule matrix (confidence only, the ``no_rule_codes`` ablation).
 """
 
@@ -29,7 +32,7 @@ from ..geometry.facts import cmp3
 from .decision import RETURN_CODES
 
 __all__ = ["RuleCodes", "SHAPE_CLASSES", "load_table", "derive_codes", "rule_matrix", "mesh_dimensions",
-           "procedural_dimensions", "resolve_rules", "RULE_MODES"]
+           "procedural_dimensions", "resolve_rules", "describe_rules", "RULE_MODES"]
 
 SHAPE_CLASSES = {0: (0,), 11: (11, 21, 31), 21: (11, 21, 31), 31: (11, 21, 31), 12: (12, 22, 32),
                  22: (12, 22, 32), 32: (12, 22, 32), 4: (4,)}
@@ -85,10 +88,13 @@ def shape_codes(extent: Sequence[float], tolerance: float = 0.20) -> tuple[int, 
     return tuple(c for c in RETURN_CODES if c in codes)
 
 
-def derive_codes(dimensions: Mapping[str, Sequence[float]], tolerance: float = 0.20) -> RuleCodes:
-    """Rule codes of every class from its dimensions (class -> (3,) extents) with the 20 % threshold."""
+def derive_codes(dimensions: Mapping[str, Sequence[float]], tolerance: float = 0.20,
+                 dimensions_source: str | None = None) -> RuleCodes:
+    """Rule codes of every class from its dimensions (class -> (3,) extents) with the 20 % threshold;
+    ``dimensions_source`` (where the dimensions came from) enters :attr:`RuleCodes.source`."""
+    where = "" if dimensions_source is None else f"{dimensions_source}:"
     return RuleCodes({str(k): shape_codes(v, tolerance) for k, v in dimensions.items()},
-                     f"derived:tolerance={tolerance}")
+                     f"derived:{where}tolerance={tolerance}")
 
 
 def mesh_dimensions(objects: Sequence[Any]) -> dict[str, tuple[float, float, float]]:
@@ -138,15 +144,19 @@ def _read_dimensions(path: str | Path) -> dict[str, tuple[float, float, float]]:
     return {str(k): tuple(float(x) for x in v) for k, v in doc.items()}
 
 
-def resolve_rules(cfg: Mapping[str, Any] | None, class_names: Sequence[str]) -> tuple[np.ndarray | None, RuleCodes | None]:
+def resolve_rules(cfg: Mapping[str, Any] | None, class_names: Sequence[str],
+                  library_dimensions: Mapping[str, Sequence[float]] | None = None,
+                  library_source: str = "library") -> tuple[np.ndarray | None, RuleCodes | None]:
     """The rule matrix for ``class_names`` from the ``rules`` config.
 
     Keys: ``mode`` (auto | table | derive | none), ``table`` (a YAML path or a name under conf/rules/),
-    ``variant`` (compat | corrected), ``dimensions`` (``procedural`` or a YAML class -> [x, y, z]),
-    ``procedural_seed``, ``tolerance`` (0.2). ``auto``: the table when it covers every class, else the derived
-    codes. Returns (matrix or None, the RuleCodes used or None).
+    ``variant`` (compat | corrected), ``dimensions`` (``library``: ``library_dimensions``, the extents the model
+    library recorded from its meshes, :func:`thor2exp.models.library.read_classes_json`; ``procedural``; or a YAML
+    class -> [x, y, z]), ``procedural_seed``, ``tolerance`` (0.2). ``auto``: the table when it covers every class,
+    else the derived codes. ``library_source`` names the library's file in :attr:`RuleCodes.source`. Returns
+    (matrix or None, the RuleCodes used or None).
     """
-    c = {"mode": "auto", "table": "uwis.yaml", "variant": "compat", "dimensions": "procedural",
+    c = {"mode": "auto", "table": "uwis.yaml", "variant": "compat", "dimensions": "library",
          "procedural_seed": 0, "tolerance": 0.2, **dict(cfg or {})}
     unknown = sorted(set(c) - {"mode", "table", "variant", "dimensions", "procedural_seed", "tolerance"})
     if unknown:
@@ -162,6 +172,37 @@ def resolve_rules(cfg: Mapping[str, Any] | None, class_names: Sequence[str]) -> 
         if mode == "table" or all(n in table.codes for n in class_names):
             return rule_matrix(class_names, table), table
     dims_src = c["dimensions"]
-    dims = procedural_dimensions(int(c["procedural_seed"])) if dims_src == "procedural" else _read_dimensions(dims_src)
-    rules = derive_codes({k: v for k, v in dims.items() if k in set(class_names)}, float(c["tolerance"]))
+    if dims_src == "library":
+        dims = dict(library_dimensions or {})
+        lacking = [n for n in class_names if n not in dims]
+        if lacking:
+            raise ConfigError(
+                f"rules.dimensions=library: the model library records no extent for class(es) {lacking} "
+                f"({library_source}); a library trained before the extents were recorded gets them when thor2-train "
+                f"runs on it again (finished models are kept; its view library must be re-rendered by thor2-render "
+                f"first if it predates them too), or give them: rules.dimensions=<YAML class: [x, y, z] in metres> "
+                f"(rules.dimensions=procedural for the procedural objects)")
+        where = library_source
+    elif dims_src == "procedural":
+        dims, where = procedural_dimensions(int(c["procedural_seed"])), f"procedural(seed={int(c['procedural_seed'])})"
+    else:
+        dims, where = _read_dimensions(dims_src), str(dims_src)
+    rules = derive_codes({k: dims[k] for k in class_names if k in dims}, float(c["tolerance"]), where)
     return rule_matrix(class_names, rules), rules
+
+
+def describe_rules(rules: RuleCodes | None, mode: str = "auto", class_names: Sequence[str] | None = None) -> str:
+    """One line saying which rule codes an evaluation used and where they came from (printed by thor2-eval), with
+    the codes of ``class_names`` (default: every class of ``rules``) in that order."""
+    if rules is None:
+        return f"rule codes: none (rules.mode={mode}: the more confident view set decides)"
+    names = list(rules.codes) if class_names is None else [n for n in class_names if n in rules.codes]
+    codes = ", ".join(f"{k} {list(rules.codes[k])}" for k in names)
+    if rules.source.startswith("table:"):
+        what = f"THOR's table {rules.source[len('table:'):]}"
+    else:
+        body = rules.source[len("derived:"):]
+        src, _, tol = body.rpartition(":")
+        what = (f"derived from the class extents in {src or '?'} ({tol.replace('tolerance=', '')} tolerance, "
+                f"spec §6.6)")
+    return f"rule codes: {what}: {codes}"

@@ -27,8 +27,8 @@ from typing import Any, Mapping, Sequence
 from ..config import to_plain
 from ..errors import ConfigError, Thor2Error, require_keys
 from ..runinfo import atomic_write_text, git_commit, write_run_info
-from .data import FAMILIES, LibraryData, library_data, with_nonfinite_count
-from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model
+from .data import FAMILIES, LibraryData, library_data, view_library_extents, with_nonfinite_count
+from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model, write_classes_json
 from .mlp import MLPParams
 from .training import LibraryModule, TrainParams
 
@@ -325,6 +325,8 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
             done = [v for v in want if _finished(model_dir(lib_dir, family, view_set, v), data, seed)]
             todo = [v for v in want if v not in done]
             jobs.append((with_nonfinite_count(data) if todo else data, want, todo))
+    if rank == 0 and jobs:  # the class list and the meshes' extents (rule codes without a user file, docs/eval.md)
+        write_classes_json(lib_dir, jobs[0][0].class_names, view_library_extents(dataset["root"]), dataset["root"])
     n_todo = sum(len(t) for _, _, t in jobs)
     bar = None
     if rank == 0 and bool(c.get("progress", True)):

@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import CacheError, ConfigError
 
 __all__ = ["FAMILIES", "LibraryData", "library_data", "check_training_classes", "count_nonfinite",
-           "with_nonfinite_count"]
+           "with_nonfinite_count", "view_library_extents"]
 
 #: family -> descriptor kind: M1 = TOPS, M2 = TOPS2 (THOR2).
 FAMILIES = {"m1": "tops", "m2": "tops2"}
@@ -130,3 +130,11 @@ def with_nonfinite_count(data: LibraryData) -> LibraryData:
     dm = data.datamodule
     emb = dm.train_set.embeddings if data.kind == "tops2" else None
     return replace(data, nonfinite=count_nonfinite(dm.train_set.images, emb, dm.rows.rows, data.max_layers))
+
+
+def view_library_extents(root: str) -> dict[str, tuple[float, float, float]]:
+    """Class name -> the extent (x, y, z, metres) of its mesh in the rendered pose, as the view library at ``root``
+    records it (``library.json``'s ``extent_m``; empty for a library rendered before it was recorded)."""
+    from ..data.synthetic import SyntheticLibrary
+
+    return SyntheticLibrary(root, require_complete=False).extents

@@ -8,6 +8,9 @@ complete or does not exist)::
                                                                   input size, descriptor cache key, colour
                                                                   network key, seed, recipe, git commit,
                                                                   final metrics, tensor shapes
+    <library_dir>/classes.json                                   the library's classes in order and each class's
+                                                                  extent (metres, the rendered pose) from the
+                                                                  view library: the rule codes' dimensions
 """
 
 from __future__ import annotations
@@ -26,12 +29,15 @@ from ..runinfo import atomic_write_text
 from .mlp import ThorMLP
 
 __all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION", "WEIGHTS_FILE", "MODEL_JSON", "model_dir", "save_model",
-           "load_model", "read_model_json", "check_keys", "LoadedModel", "ModelLibrary"]
+           "load_model", "read_model_json", "check_keys", "LoadedModel", "ModelLibrary", "CLASSES_JSON",
+           "CLASSES_FORMAT", "write_classes_json", "read_classes_json"]
 
 MODEL_FORMAT = "thor2exp.model"
 MODEL_FORMAT_VERSION = 1
 WEIGHTS_FILE = "weights.safetensors"
 MODEL_JSON = "model.json"
+CLASSES_JSON = "classes.json"
+CLASSES_FORMAT = "thor2exp.library-classes"
 
 
 def model_dir(library_dir: str | Path, family: str, view_set: str, layers: int) -> Path:
@@ -170,3 +176,35 @@ class ModelLibrary:
         """Every model must have been trained on the descriptors it is about to be used with."""
         for lm in self.models.values():
             check_keys(lm.info, descriptor_key, colornet_key, str(lm.path))
+
+
+def write_classes_json(library_dir: str | Path, class_names, extents_m: Mapping[str, Any], views_root: str) -> Path:
+    """``<library_dir>/classes.json``: the class names in class-id order and, per class, the AABB extent
+    ``[x, y, z]`` in metres of its mesh in the pose it was rendered in (the view library's ``extent_m``; classes of
+    a library rendered before that was recorded have none). Written atomically, and only when its content changes
+    (a rerun of thor2-train over a finished library adds it to an older library without retraining)."""
+    path = Path(library_dir) / CLASSES_JSON
+    doc = {"format": CLASSES_FORMAT, "version": 1, "class_names": [str(c) for c in class_names],
+           "extent_m": {str(c): [float(x) for x in extents_m[c]] for c in class_names if c in extents_m},
+           "views_root": str(views_root)}
+    text = json.dumps(doc, indent=2, sort_keys=True)
+    if not (path.is_file() and path.read_text() == text):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, text)
+    return path
+
+
+def read_classes_json(library_dir: str | Path) -> dict[str, Any] | None:
+    """The ``classes.json`` of a library folder (:func:`write_classes_json`), or None when it has none; a corrupt
+    one raises :class:`ConfigError` naming it."""
+    path = Path(library_dir) / CLASSES_JSON
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{path}: unreadable ({e}); rerun thor2-train on this library to rewrite it") from e
+    if not isinstance(doc, dict) or doc.get("format") != CLASSES_FORMAT or not isinstance(doc.get("class_names"), list) \
+            or not isinstance(doc.get("extent_m"), dict):
+        raise ConfigError(f"{path}: not a {CLASSES_FORMAT} file; rerun thor2-train on this library to rewrite it")
+    return doc

@@ -45,6 +45,7 @@ __all__ = [
     "LibrarySummary",
     "render_view_library",
     "encode_view",
+    "posed_extent",
 ]
 
 _RENDER_STAGE_VERSION = 1  # bump when the renderer's output for identical inputs changes
@@ -103,6 +104,19 @@ class _Task:
     object_dir: str
     views: tuple[tuple[int, int], ...]  # (polar, azimuth)
     nthreads: int
+
+
+def posed_extent(vertices: np.ndarray, triangles: np.ndarray, hpr, scale: float) -> list[float]:
+    """AABB extent ``[x, y, z]`` (metres, rounded to 1 µm) of a mesh in the pose it is rendered in (``hpr`` and
+    ``scale`` applied; centring does not change it), over the vertices its triangles use. ``library.json`` records
+    it per object as ``extent_m``: the "actual object dimensions" from which the rule codes are derived (spec §6.6;
+    :func:`thor2exp.eval.rules.derive_codes` sorts the three values, so the axis order does not matter)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles)
+    if t.size:
+        v = v[np.unique(t.reshape(-1))]
+    w = v @ object_pose(hpr, scale)[:3, :3].T
+    return [round(float(x), 6) for x in (w.max(axis=0) - w.min(axis=0))]
 
 
 def _object_pose(mesh_vertices: np.ndarray, hpr, scale, center: bool) -> np.ndarray:
@@ -270,11 +284,12 @@ def render_view_library(objects: Sequence[ObjectSpec], out_root: str | Path,
             obj_path = write_textured_obj(o.load(), root / "meshes" / o.name)
         else:
             obj_path = Path(o.path)
-        load_textured_obj(obj_path)  # validates OBJ + MTL + texture, raises DatasetError naming the file
+        mesh = load_textured_obj(obj_path)  # validates OBJ + MTL + texture, raises DatasetError naming the file
         mkey = mesh_files_hash(obj_path)
         okey = stable_hash("render.views.object", rkey, mkey, list(o.hpr), o.scale)
         entries.append({"name": o.name, "class_id": cid, "mesh": _mesh_entry(obj_path, root),
-                        "hpr_deg": [float(x) for x in o.hpr], "scale": float(o.scale), "category": o.category})
+                        "hpr_deg": [float(x) for x in o.hpr], "scale": float(o.scale), "category": o.category,
+                        "extent_m": posed_extent(mesh.vertices, mesh.triangles, o.hpr, o.scale)})
         tasks_meta.append((o, obj_path, mkey, okey))
 
     library = {"format": layout.FORMAT, "version": layout.VERSION, **glob_block, "objects": entries,

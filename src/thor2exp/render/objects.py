@@ -15,7 +15,9 @@ __all__ = ["ObjectSetParams", "load_object_set"]
 class ObjectSetParams:
     """Which objects to render.
 
-    source : ``"procedural"`` (the embedded set, :func:`procedural_objects`) or ``"manifest"`` (user meshes).
+    source : ``"procedural"`` (the embedded set, :func:`procedural_objects`) or ``"manifest"`` (user meshes). A
+        ``manifest`` given with ``source="procedural"`` (``thor2-render render.objects.manifest=m.yaml`` over the
+        default object group) selects the manifest: naming one is asking for those meshes.
     seed : procedural set seed.
     manifest : path of the YAML manifest (source = manifest), a relative path is relative to ``base_dir``
         (default: the working folder, the apps' rule for every path a user types).
@@ -30,6 +32,8 @@ class ObjectSetParams:
     def __post_init__(self) -> None:
         if self.source not in ("procedural", "manifest"):
             raise ConfigError(f"objects.source must be 'procedural' or 'manifest', got {self.source!r}")
+        if self.source == "procedural" and self.manifest not in (None, ""):
+            object.__setattr__(self, "source", "manifest")
         if self.source == "manifest" and not self.manifest:
             raise ConfigError("objects.manifest: give the path of a mesh manifest YAML when source=manifest")
 

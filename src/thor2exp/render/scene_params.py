@@ -278,6 +278,8 @@ class SceneParams:
 
     Which videos: every combination of ``environments`` x ``lights`` x ``levels`` x ``categories`` and the first
     ``videos_per_condition`` (1 or 2) ids of each spec §7 cell, ``frames_per_video`` frames each.
+    ``categories="auto"``: the categories of the object set's objects (every object must then have one of the UW-IS
+    categories, so that every object appears in some video; your own meshes: ``category:`` in the manifest).
     ``rgb_noise_std`` : Gaussian colour noise (8-bit units) of the colour sensor.
     """
 
@@ -285,7 +287,7 @@ class SceneParams:
     environments: tuple[str, ...] = ENVIRONMENTS
     lights: tuple[int, ...] = (1, 2)
     levels: tuple[int, ...] = (1, 2, 3)
-    categories: tuple[str, ...] = CATEGORIES
+    categories: tuple[str, ...] | str = CATEGORIES
     videos_per_condition: int = 2
     frames_per_video: int = 4
     rgb_noise_std: float = 1.5
@@ -299,7 +301,13 @@ class SceneParams:
     def __post_init__(self) -> None:
         for name, allowed in (("environments", ENVIRONMENTS), ("lights", (1, 2)), ("levels", (1, 2, 3)),
                               ("categories", CATEGORIES)):
-            vals = tuple(getattr(self, name))
+            if name == "categories" and self.categories == "auto":
+                continue
+            vals = getattr(self, name)
+            if isinstance(vals, str):
+                raise ConfigError(f"scenes.{name}={vals!r}: a list of values among {list(allowed)}"
+                                  + (" or auto (the object set's categories)" if name == "categories" else ""))
+            vals = tuple(vals)
             if name == "levels":
                 vals = tuple(_LEVEL_IDS.get(v, v) if isinstance(v, str) else v for v in vals)
             bad = [v for v in vals if v not in allowed]

@@ -36,8 +36,8 @@ import yaml
 
 from ..config import params_to_dict
 from ..errors import ConfigError
-from ..formats.uwis import (DATASET_YAML, DEPTH_UNITS_PER_M, OCCLUSION_NAMES, SCENES_FORMAT, SCENES_VERSION,
-                            frame_id, images_dir, uwis_video_id)
+from ..formats.uwis import (CATEGORIES, DATASET_YAML, DEPTH_UNITS_PER_M, OCCLUSION_NAMES, SCENES_FORMAT,
+                            SCENES_VERSION, frame_id, images_dir, uwis_video_id)
 from ..hashing import stable_hash
 from ..runinfo import atomic_write_text
 from .arrangement import PlacedObject, SceneObject, polygons_overlap, prepare_objects, resting_rotations
@@ -68,6 +68,7 @@ __all__ = [
     "OcclusionTargetMissed",
     "uwis_video_id",
     "plan_videos",
+    "scene_categories",
     "prepare_objects",
     "make_texture",
     "background_meshes",
@@ -134,14 +135,29 @@ def _video_objects(pool: Sequence[SceneObject], all_names: set[str], n: int, dup
     return tuple(out)
 
 
+def scene_categories(objs: Sequence[SceneObject], params: SceneParams) -> tuple[str, ...]:
+    """``params.categories``, or with ``"auto"`` the UW-IS categories of the object set's objects (in the UW-IS
+    order); an object whose category is none of them raises (it would be in no video)."""
+    if params.categories != "auto":
+        return tuple(params.categories)
+    other = sorted({f"{o.class_name} ({o.category!r})" for o in objs if o.category not in CATEGORIES})
+    if other:
+        raise ConfigError(f"scenes.categories=auto: object(s) {other} have no UW-IS category; a scene video holds "
+                          f"objects of one category among {list(CATEGORIES)}: give each object one (`category:` in "
+                          f"the mesh manifest), or list scenes.categories explicitly")
+    present = {o.category for o in objs}
+    return tuple(c for c in CATEGORIES if c in present)
+
+
 def plan_videos(objs: Sequence[SceneObject], params: SceneParams) -> list[VideoPlan]:
     """Every video of the dataset in ascending id, deterministic from ``params.seed``."""
     plans = []
     names = {o.name for o in objs}
+    categories = scene_categories(objs, params)
     for env in params.environments:
         for light in params.lights:
             for level in params.levels:
-                for cat in params.categories:
+                for cat in categories:
                     pool = [o for o in objs if o.category == cat]
                     if not pool:
                         raise ConfigError(
