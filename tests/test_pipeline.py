@@ -14,7 +14,7 @@ from thor2exp.errors import ConfigError
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 #: the thor2-run experiments (conf/experiment/ also holds thor2-vit's vit_*.yaml, diffs over vit_app.yaml)
-EXPERIMENTS = ("demo", "smoke", "uwis_table2", "ocid_table1")
+EXPERIMENTS = ("demo", "smoke", "uwis_table2", "ocid_table1", "custom")
 
 
 def _compose(overrides: list[str]):
@@ -22,7 +22,7 @@ def _compose(overrides: list[str]):
         return compose("run", overrides=overrides, return_hydra_config=False)
 
 
-def test_the_four_experiments_exist():
+def test_the_experiments_exist():
     assert set(EXPERIMENTS) <= {p.stem for p in (CONF / "experiment").glob("*.yaml")}
 
 
@@ -39,6 +39,45 @@ def test_every_experiment_composes(name):
     if name in ("uwis_table2", "ocid_table1"):
         assert cfg.render_job == "views" and OmegaConf.is_missing(cfg.dataset, "root")
         assert cfg.render.objects.source == "manifest"
+    if name == "custom":  # your meshes; THOR's recipe; the grid stated in the file (15° x 15°, THOR: 5° x 5°)
+        assert cfg.render.objects.source == "manifest" and OmegaConf.is_missing(cfg.render.objects, "manifest")
+        assert cfg.render_job == "auto" and cfg.dataset.root.endswith("run_data/scenes")
+        assert (cfg.render.views.azimuth_step_deg, cfg.render.views.polar_step_deg) == (15, 15)
+        assert (cfg.render.views.width, cfg.render.views.height) == (800, 600)
+        assert "15° x 15°" in (CONF / "experiment" / "custom.yaml").read_text()
+        assert (cfg.train.epochs, cfg.train.lr, cfg.train.lr_decayed, cfg.train.decay_after_epoch,
+                cfg.train_stage.batch_size) == (100, 0.01, 0.001, 50, 32)
+        assert cfg.render.scenes.categories == "auto" and cfg.rules.dimensions == "library"
+        assert cfg.eval.classes == "library"
+
+
+def test_custom_experiment_takes_any_dataset_on_the_command_line():
+    for ds, target in (("uwis", "thor2exp.data.uwis.UWISReader"), ("ocid_ycb10", "thor2exp.data.ocid.OCIDReader")):
+        cfg = _compose(["experiment=custom", "render.objects.manifest=m.yaml", f"dataset={ds}", "dataset.root=/rec"])
+        assert cfg.dataset._target_ == target and cfg.dataset.root == "/rec" and cfg.dataset.classes is None
+
+
+def test_render_job_auto_renders_the_scenes_only_when_they_are_evaluated(tmp_path, monkeypatch, capsys):
+    """``render_job=auto``: thor2-render gets job=both when dataset.root is this run's scenes folder, else views."""
+    import thor2exp.render.app as render_app
+    from thor2exp.pipeline import run_pipeline
+
+    jobs = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_render(cfg, run_dir):
+        jobs.append(cfg["job"])
+        raise Stop
+
+    monkeypatch.setattr(render_app, "run_render", fake_render)
+    monkeypatch.setattr("thor2exp.color.app.run_colornet", lambda cfg, run_dir: {})
+    for root, want in ((str(tmp_path / "data" / "scenes"), "both"), (str(tmp_path / "rec"), "views")):
+        with pytest.raises(Stop):
+            run_pipeline(_compose(_smoke(tmp_path, ["render_job=auto", f"dataset.root={root}"])), tmp_path / "r")
+        assert jobs[-1] == want
+    assert "not this run's scenes folder: rendering the training views only" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("ablation", ["thor", "m2_only", "fusion_per_set"])
