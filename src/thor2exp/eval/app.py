@@ -197,8 +197,8 @@ def check_dataset_objects(dm: Any, lib_classes: tuple[str, ...], declared: tuple
     ``policy="library"``; with ``subset`` they stay excluded and the returned record (metrics.json ``classes``)
     names them."""
     lacking: dict[str, int] = {}
-    for ex in dm.excluded:
-        if ex.reason == "unknown_class" and ex.class_name:
+    for ex in dm.excluded:  # (a library class missing from a narrower dataset.classes you gave stays unknown_class)
+        if ex.reason == "unknown_class" and ex.class_name and ex.class_name not in lib_classes:
             lacking[ex.class_name] = lacking.get(ex.class_name, 0) + int(ex.count)
     for r in dm.records:
         if r.class_name not in lib_classes:
