@@ -223,7 +223,16 @@ def test_a_dataset_class_the_library_lacks_is_an_error_naming_both_lists(setup, 
     (real / "dataset.yaml").write_text(yaml.safe_dump({"intrinsics": K.to_dict()}))
     with pytest.raises(ConfigError, match=r"1 object\(s\) of class\(es\) the library lacks \{'mug': 1\} \(dataset "
                                           r"classes \['blue_slab', 'mug', 'red_box'\]; library: \['red_box', 'blue_slab'\]"):
-        run_eval(compose_cfg("eval_app", eval_over(setup, f"dataset.root={real}", classes="library")), tmp_path / "r2")
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"dataset.root={real}", f"cache_dir={cache}",
+                                                   classes="library")), tmp_path / "r2")
+    # the same check on the prepared entry alone (thor2-run makes it right after preparing, before training)
+    from thor2exp.eval.app import check_prepared_classes
+
+    (entry,) = [p for p in (cache / "frames").iterdir() if not p.name.startswith(".")]
+    with pytest.raises(ConfigError, match=r"1 object\(s\) of class\(es\) the library lacks \{'mug': 1\}"):
+        check_prepared_classes(entry, ("red_box", "blue_slab"), None, "library")
+    info = check_prepared_classes(entry, ("red_box", "blue_slab"), None, "subset")
+    assert info["not_in_library"] == {"mug": 1} and info["dataset"] == ["blue_slab", "mug", "red_box"]
     # an explicit dataset class list is checked the same way; aliases map a dataset name onto a library class
     with pytest.raises(ConfigError, match=r"the library lacks \['mug'\]"):
         run_eval(compose_cfg("eval_app", eval_over(setup, f"dataset.root={real}", "dataset.classes=[red_box,mug]",

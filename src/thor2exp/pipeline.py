@@ -165,7 +165,7 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         objects_params = dataclasses.replace(objects_params, manifest=user_path(objects_params.manifest,
                                                                                 "render.objects.manifest"))
     library_classes = tuple(o.name for o in load_object_set(objects_params))
-    eval_dataset, _ = dataset_with_library_classes(dataset, library_classes, str((c.get("eval") or {}).get(
+    eval_dataset, declared = dataset_with_library_classes(dataset, library_classes, str((c.get("eval") or {}).get(
         "classes", "library")))
     render_job = c["render_job"]
     if render_job == "auto":  # our scenes only when they are what gets evaluated
@@ -191,6 +191,11 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{views_root}: the view library's classes differ from render.objects' "
                           f"{list(library_classes)}; render into another data_root")
     scenes = stage("04_prepare_scenes", run_prepare, dict(common, dataset=eval_dataset))
+    # a dataset without a class file (real UW-IS, OCID): its objects tell, now, before the library is trained
+    from .eval.app import check_prepared_classes
+
+    check_prepared_classes(scenes["entries"][-1]["path"], library_classes, declared,
+                           str((c.get("eval") or {}).get("classes", "library")))
 
     ts = dict(c["train_stage"])
     render_cfg = c.get("render") or {}

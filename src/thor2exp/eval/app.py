@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 from ..config import build_params, to_plain
 from ..errors import ConfigError, require_keys
@@ -31,7 +31,8 @@ from .module import EvalModule, objects_from_records
 from .outputs import format_table, write_outputs
 from .rules import describe_rules, resolve_rules
 
-__all__ = ["run_eval", "dataset_with_library_classes", "check_dataset_objects", "describe_classes"]
+__all__ = ["run_eval", "dataset_with_library_classes", "check_dataset_objects", "check_prepared_classes",
+           "describe_classes"]
 
 _APP_KEYS = ("paths", "dataset", "descriptor", "colornet", "hydra", "library", "cache_dir", "eval", "rules", "prepare",
              "prepare_workers", "batch_size", "frames_per_unit", "figures", "scenes_per_condition", "scene_method",
@@ -90,7 +91,8 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         report = dm.prepare_report
     dm.setup("predict")
     summ = dm.summary()
-    class_info = check_dataset_objects(dm, lib_classes, declared, params.classes)
+    class_info = check_dataset_objects([(x.reason, x.class_name, x.count) for x in dm.excluded],
+                                       [r.class_name for r in dm.records], lib_classes, declared, params.classes)
     if not dm.records:
         raise ConfigError(f"the evaluation dataset {dataset.get('root')} gave no objects with descriptors "
                           f"(excluded: {summ['excluded_by_reason'] or 'none'}; cache {summ['cache']}); nothing to "
@@ -190,21 +192,24 @@ def dataset_with_library_classes(dataset: Mapping[str, Any], lib_classes: tuple[
     return out, declared
 
 
-def check_dataset_objects(dm: Any, lib_classes: tuple[str, ...], declared: tuple[str, ...] | None, policy: str
+def check_dataset_objects(excluded: Iterable[tuple[str, str | None, int]], record_classes: Iterable[str],
+                          lib_classes: tuple[str, ...], declared: tuple[str, ...] | None, policy: str
                           ) -> dict[str, Any]:
-    """Which dataset objects have a class the library lacks (the reader's ``unknown_class`` skips that name a
-    class, and records of classes outside the library): an error naming them and both lists with
-    ``policy="library"``; with ``subset`` they stay excluded and the returned record (metrics.json ``classes``)
-    names them."""
+    """Which dataset objects have a class the library lacks: the reader's ``unknown_class`` skips that name a class
+    (``excluded`` = (reason, class name, count) per excluded object) and described objects of classes outside the
+    library (``record_classes``, one per object). An error naming them and both lists with ``policy="library"``;
+    with ``subset`` they stay excluded and the returned record (metrics.json ``classes``) names them."""
     lacking: dict[str, int] = {}
-    for ex in dm.excluded:  # (a library class missing from a narrower dataset.classes you gave stays unknown_class)
-        if ex.reason == "unknown_class" and ex.class_name and ex.class_name not in lib_classes:
-            lacking[ex.class_name] = lacking.get(ex.class_name, 0) + int(ex.count)
-    for r in dm.records:
-        if r.class_name not in lib_classes:
-            lacking[r.class_name] = lacking.get(r.class_name, 0) + 1
+    for reason, name, count in excluded:  # (a library class missing from a narrower dataset.classes stays unknown)
+        if reason == "unknown_class" and name and name not in lib_classes:
+            lacking[name] = lacking.get(name, 0) + int(count)
+    described = set()
+    for name in record_classes:
+        described.add(name)
+        if name not in lib_classes:
+            lacking[name] = lacking.get(name, 0) + 1
     lacking = dict(sorted(lacking.items()))
-    seen = sorted({r.class_name for r in dm.records} | set(lacking))
+    seen = sorted(described | set(lacking))
     if lacking and policy == "library":
         n = sum(lacking.values())
         raise ConfigError(
@@ -214,6 +219,18 @@ def check_dataset_objects(dm: Any, lib_classes: tuple[str, ...], declared: tuple
             f"eval.classes=subset")
     return {"policy": policy, "library": list(lib_classes), "dataset": list(declared) if declared is not None else seen,
             "not_in_library": lacking}
+
+
+def check_prepared_classes(entry_path: str | Path, lib_classes: tuple[str, ...], declared: tuple[str, ...] | None,
+                           policy: str) -> dict[str, Any]:
+    """:func:`check_dataset_objects` over a prepared evaluation descriptor entry (``thor2-run`` runs it right after
+    preparing the evaluation descriptors, so a dataset without a class file fails before the library is trained)."""
+    from ..cache import open_entry
+
+    extras = open_entry(entry_path).extras()
+    excluded = [(x.get("reason"), x.get("class_name"), int(x.get("count", 1))) for e in extras for x in e["excluded"]]
+    return check_dataset_objects(excluded, [o["class_name"] for e in extras for o in e["objects"]], lib_classes,
+                                 declared, policy)
 
 
 def describe_classes(info: Mapping[str, Any]) -> str:
