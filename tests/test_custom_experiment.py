@@ -122,3 +122,24 @@ def test_thor2_render_scenes_of_your_meshes(shared_meshes, tmp_path):
     names = {n for f in frames for n in f.instances.values()}
     assert names == {"soap", "stapler_1", "toothpaste_1"}
     assert all(np.count_nonzero(f.labels) > 0 for f in frames)
+
+
+@pytest.mark.slow
+def test_custom_experiment_sweeps_seeds_and_aggregates(shared_meshes, tmp_path):
+    """``-m seed=...`` as for the other experiments: one run folder per seed, the views and descriptors shared, one
+    library per seed, and thor2-aggregate's table over them (~75 s on 2 loaded cores)."""
+    manifest = write_manifest(tmp_path / "my_meshes", shared_meshes)
+    proc = _app("run", ["-m", "experiment=custom", f"render.objects.manifest={manifest}", "seed=1,2",
+                        "data_root=data", "cache_dir=cache", *REDUCED], tmp_path, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    (sweep,) = list((tmp_path / "outputs" / "run_multirun").iterdir())
+    sums = [json.loads((sweep / j / "run_summary.json").read_text()) for j in ("0", "1")]
+    assert [s["seed"] for s in sums] == [1, 2] and sums[0]["library"]["key"] == sums[1]["library"]["key"]
+    assert sorted(p.name for p in (tmp_path / "data" / "library" / sums[0]["library"]["key"]).iterdir()) == \
+        ["seed1", "seed2"]
+    assert "02_render" not in sums[0]["stages_reused"] and sums[1]["descriptors"] == sums[0]["descriptors"]
+    agg = subprocess.run([sys.executable, "-c", "from thor2exp.cli import aggregate; aggregate()", str(sweep),
+                          "--no-plot"], capture_output=True, text=True, env=_env(tmp_path), cwd=tmp_path, timeout=120)
+    assert agg.returncode == 0, agg.stderr[-2000:]
+    assert "mean ± std over seeds [1, 2] (experiment custom)" in agg.stdout
+    assert all(f"| {m} |" in agg.stdout for m in ("THOR", "M2 only", "THOR2"))

@@ -8,6 +8,8 @@
 # * Training views: THOR's view sphere (radius 1.5 m, 800 x 600, hfov 40°, unlit) on a 15° x 15° grid by default:
 #   24 azimuths x 11 polars (10°..160°) = 264 views per object. THOR's full sphere is 5° x 5° = 2376 views per object
 #   (render.views.azimuth_step_deg=5 render.views.polar_step_deg=5): 9x the renders, descriptors and training time.
+#   On 2 loaded CPU cores 20 epochs of a 60-view grid of 3 objects trained in ~3 min (docs/your-objects.md), so THOR's
+#   100 epochs on this grid take about an hour per seed for 3 objects and grow with the objects; trainer=gpu helps.
 # * Training: THOR's recipe (conf/run.yaml): batch 32, 100 epochs, Adam lr 1e-2 -> 1e-3 after epoch 50, 80/20 split.
 # * Evaluation dataset: by default cluttered scenes of the same meshes in the UW-IS layout (render_job=auto renders
 #   them because dataset.root is this run's scenes folder; every object needs a UW-IS `category:` in the manifest:
