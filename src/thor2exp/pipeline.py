@@ -8,8 +8,10 @@ into a numbered sub-folder of the run folder:
    ``render_job=auto``: the scenes only when the evaluation dataset is this run's scenes folder
    ``<data_root>/scenes``); COMPLETE markers resume;
 3. ``03_prepare_views`` / ``04_prepare_scenes``  descriptor caches (content keys, shared between seeds); the
-   evaluation dataset's class list defaults to the view library's (``dataset.classes: null``), and a dataset that
-   declares classes the library lacks is refused here, before any descriptor is computed (``eval.classes``);
+   evaluation dataset's class list defaults to the library's (``render.objects``' names; ``dataset.classes: null``).
+   A dataset whose declared classes (``dataset.yaml``, ``dataset.classes``) the library lacks is refused before
+   stage 1; one without a class file right after stage 4, from its objects, before training (``eval.classes``:
+   ``library`` = refuse, ``subset`` = score the library's classes and say so);
 4. ``05_train``     the M1 / M2 library in ``<data_root>/library/<key>/seed<seed>``: ``key`` hashes everything the
    weights depend on (objects, view sphere, descriptor, colour network, model, recipe, split, families, view sets,
    layers, batch size); finished model folders are skipped by ``run_train`` itself;
