@@ -94,3 +94,20 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path):
     assert r.returncode == 2 and "is a file" in r.stderr
     r = thor2_cache(["list", "cache_dri=x"], out)
     assert r.returncode == 2 and "cache_dri" in r.stderr
+
+
+def test_gc_deletes_a_linked_colour_network_and_its_version_folder(tmp_path):
+    """A colour network entry is a link to a hidden version folder (ColorNetwork.save): gc removes both."""
+    from thor2exp.cache.manage import gc, list_entries
+
+    nets = tmp_path / "cache" / "colornet"
+    version = nets / ".abc123.0f0f.v"
+    version.mkdir(parents=True)
+    (version / "meta.json").write_text(json.dumps({"format": "thor2exp.colornet", "complete": True}))
+    (version / "network.npz").write_bytes(b"x" * 100)
+    os.symlink(version.name, nets / "abc123")
+    (e,) = list_entries(tmp_path / "cache")
+    assert (e.stage, e.key, e.bytes) == ("colornet", "abc123", 100 + len((version / "meta.json").read_bytes()))
+    rep = gc(tmp_path / "cache", runs=[], dry_run=False, min_age_s=0)
+    assert [d.key for d in rep.deleted] == ["abc123"]
+    assert sorted(os.listdir(nets)) == []  # neither the link nor the version folder nor a .gc- leftover

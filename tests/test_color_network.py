@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import math
 
 import numpy as np
@@ -245,9 +246,13 @@ def test_save_load_round_trip_and_cache(net, tmp_path):
     for name in ("delta", "mean_lab", "mean_rgb", "edges", "edge_weight", "lut", "set_table", "set_phi"):
         np.testing.assert_array_equal(getattr(back, name), getattr(net, name))
     assert back.coverage == net.coverage
+    first = path.resolve()
     net.save(path)  # replacing an existing artifact works
     assert ColorNetwork.load(path).key == net.key
-    assert not list(tmp_path.glob(".*"))  # no temporary folders left behind
+    # `a` is a link to its version folder; the replaced version and every temporary folder are gone
+    assert path.is_symlink() and not os.path.isabs(os.readlink(path))
+    assert sorted(tmp_path.glob(".*")) == [path.resolve()] and path.resolve() != first
+    assert oct(path.resolve().stat().st_mode & 0o777) == "0o755"
 
 
 def test_get_or_build_loads_the_cached_artifact(net, tmp_path, monkeypatch):

@@ -27,7 +27,8 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
-from .errors import Thor2Error
+from .errors import DiskFullError, Thor2Error
+from .runinfo import atomic_write_bytes
 from .runinfo import atomic_write_text
 
 __all__ = ["IncomparableRuns", "Table", "collect", "build_table", "pooled_intervals", "write_table", "main"]
@@ -356,11 +357,10 @@ def plot_bars(t: Table, path: Path) -> Path:
     ax.set_title(f"{t.experiment}: mean ± std over seeds {list(t.seeds)}")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
     plt.close(fig)
-    tmp.replace(path)
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 
@@ -387,6 +387,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         table = build_table(collect(a.sweep_dir))
         paths = write_table(table, a.out or a.sweep_dir, plot=not a.no_plot)
     except Thor2Error as e:
+        if isinstance(e, DiskFullError) and e.key is None:
+            e = DiskFullError(e.path, "--out")  # where the tables go (SWEEP_DIR by default)
         print(f"thor2-aggregate: {e}", file=sys.stderr)
         return 2
     print(to_markdown(table), end="")

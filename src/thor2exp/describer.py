@@ -39,7 +39,7 @@ import numpy as np
 from .camera import Intrinsics
 from .describe import (DescribeParams, FrameResult, ObjectDescriptor, describe_frame, describe_planned,
                        describe_window, frame_plan, frame_result, largest_first, missing_instance)
-from .errors import ObjectSkip, Thor2Error
+from .errors import ObjectSkip, Thor2Error, is_disk_full
 from .geometry import FrameWindow, object_window
 from .geometry.checks import FrameInputError
 
@@ -198,6 +198,11 @@ def _ship_frame(frame: "Frame", shm_dir: str | None) -> "Frame | _ShippedFrame":
                 if pad:
                     f.write(b"\0" * pad)
                     offset += pad
+    except OSError as e:
+        os.unlink(path)
+        if is_disk_full(e):  # the RAM folder is full: send the frame itself (pickled; slower, same result)
+            return frame
+        raise
     except BaseException:
         os.unlink(path)
         raise

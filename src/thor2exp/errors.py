@@ -5,6 +5,8 @@ Three families:
 * :class:`ConfigError`: a bad parameter or config key. The message names the key and the fix.
 * :class:`DatasetError`: a missing, corrupt or malformed input file. The message names the path and what
   was expected there.
+* :class:`DiskFullError`: a write failed because the file system is full or over quota. It names the path; the
+  apps add the config key that chose the folder (:func:`is_disk_full`, :func:`disk_full_as_error`).
 * :class:`ObjectSkip` and its subclasses: one object of a frame cannot be described (empty mask, no valid
   depth, too few points, longer than the slicing range, ...). Callers catch exactly these, count them with a
   :class:`SkipCounter` and report the counts at the end of a run; nothing is dropped silently.
@@ -12,9 +14,13 @@ Three families:
 
 from __future__ import annotations
 
+import errno
+import re
+import shutil
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Iterator, Mapping
 
 
 class Thor2Error(Exception):
@@ -47,6 +53,66 @@ class DatasetError(Thor2Error):
 
 class CacheError(Thor2Error):
     """A cache entry cannot be written or read (corrupt entries are recomputed, not raised)."""
+
+
+class DiskFullError(Thor2Error):
+    """A write failed because the file system is full (``ENOSPC``), over quota (``EDQUOT``) or wrote short.
+
+    Parameters
+    ----------
+    path:
+        The file or folder being written (the final name, not a temporary one).
+    key:
+        The config key that chose the folder (``cache_dir``, ``paths.output_root``, ...), when known; the apps
+        fill it in (``thor2exp.cli.run_app``) from the path. Without one the message says "the output folder".
+    """
+
+    def __init__(self, path: Any, key: str | None = None):
+        self.path = str(path)
+        self.key = key
+        super().__init__(f"disk full while writing {self.path}: free space or point "
+                         f"{key or 'the output folder'} elsewhere")
+
+    def __reduce__(self):  # so the error survives a trip back from a worker process
+        return (type(self), (self.path, self.key))
+
+
+#: numpy's ``ndarray.tofile`` (and so ``np.save`` to a file) reports a short ``fwrite`` as an ``OSError`` without
+#: an errno: "114688 requested and 79840 written". On a regular file a short write means the disk (or quota) is full.
+_SHORT_WRITE = re.compile(r"\d+ requested and \d+ written")
+_FULL_ERRNOS = frozenset(e for e in (errno.ENOSPC, getattr(errno, "EDQUOT", None)) if e is not None)
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """True for an ``OSError`` that says the disk is full: errno ``ENOSPC`` / ``EDQUOT``, numpy's short-write
+    message, or a ``shutil.Error`` (``copytree``) whose collected failures include one of these."""
+    if isinstance(exc, DiskFullError):
+        return True
+    if not isinstance(exc, OSError):
+        return False
+    if exc.errno in _FULL_ERRNOS:
+        return True
+    if exc.errno is None and exc.args and isinstance(exc.args[0], str) and _SHORT_WRITE.fullmatch(exc.args[0]):
+        return True
+    if isinstance(exc, shutil.Error) and exc.args and isinstance(exc.args[0], list):
+        texts = [str(row[-1]) for row in exc.args[0] if isinstance(row, (tuple, list)) and row]
+        return any(f"[Errno {e}]" in t for t in texts for e in _FULL_ERRNOS)
+    return False
+
+
+@contextmanager
+def disk_full_as_error(path: Any) -> Iterator[None]:
+    """Turn a disk-full ``OSError`` raised inside the block into a :class:`DiskFullError` naming ``path`` (other
+    errors pass unchanged; a nested block's DiskFullError is renamed to this, outer, path). The writer's own
+    ``except`` / ``finally`` still removes its temporary files."""
+    try:
+        yield
+    except DiskFullError as e:  # from a nested writer: name the outer (final) path, e.g. the unit, not its file
+        raise DiskFullError(path, e.key) from e
+    except OSError as e:
+        if is_disk_full(e):
+            raise DiskFullError(path) from e
+        raise
 
 
 class ObjectSkip(Thor2Error):

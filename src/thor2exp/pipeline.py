@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from .config import to_plain
-from .errors import ConfigError, require_keys
+from .errors import ConfigError, disk_full_as_error, require_keys
 from .hashing import stable_hash
 from .runinfo import atomic_write_text, write_run_info
 
@@ -224,7 +224,8 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
         run_eval(eval_cfg, tmp)
         shutil.rmtree(eval_dir, ignore_errors=True)
         tmp.rename(eval_dir)
-    shutil.copytree(eval_dir, run_dir / "06_eval", dirs_exist_ok=True)
+    with disk_full_as_error(run_dir / "06_eval"):
+        shutil.copytree(eval_dir, run_dir / "06_eval", dirs_exist_ok=True)
     timings["06_eval"] = round(time.perf_counter() - t0, 3)
     metrics = json.loads((eval_dir / "metrics.json").read_text())
 

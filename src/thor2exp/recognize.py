@@ -41,7 +41,8 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from .camera import Intrinsics
-from .errors import ConfigError, Thor2Error
+from .errors import ConfigError, Thor2Error, disk_full_as_error
+from .runinfo import atomic_write_text
 
 __all__ = ["Recognition", "Recognizer", "bundle_library", "DESCRIBE_JSON", "STAGES"]
 
@@ -160,14 +161,15 @@ def bundle_library(library_dir: str | Path) -> Path:
     fams = tuple(sorted({k[0] for k in lib}))
     desc, _ = _describe_json(lib, fams)
     root = Path(lib.root)
-    (root / DESCRIBE_JSON).write_text(json.dumps(desc, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(root / DESCRIBE_JSON, json.dumps(desc, indent=2, sort_keys=True) + "\n")
     if "m2" in fams:
         _, ck, _ = library_keys(lib, "m2")
         if ck:
             src = _colornet_path(lib, ck, None)
             dst = root / "colornet" / ck
             if src.resolve() != dst.resolve():
-                shutil.copytree(src, dst, dirs_exist_ok=True)
+                with disk_full_as_error(dst):
+                    shutil.copytree(src, dst, dirs_exist_ok=True)
     return root
 
 

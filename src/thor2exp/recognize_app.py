@@ -17,7 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .config import to_plain
-from .errors import ConfigError, require_keys
+from .errors import ConfigError, DiskFullError, disk_full_as_error, require_keys
 from .interrupt import Interrupted
 from .runinfo import atomic_write_bytes, atomic_write_text, write_run_info
 
@@ -61,6 +61,20 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
     atomic_write_bytes(path, buf.tobytes())  # an interrupted write leaves no half image
+
+
+def append_line(out: Any, data: bytes, path: Path) -> None:
+    """Append one whole line to the unbuffered binary file ``out`` (``path``): on a full disk the file is cut back
+    to the lines before it (no torn last line) and :class:`~thor2exp.errors.DiskFullError` names ``path``."""
+    end = out.tell()
+    try:
+        with disk_full_as_error(path):
+            view = memoryview(data)
+            while view:  # a raw write may be short; the next one then reports why
+                view = view[out.write(view):]
+    except DiskFullError:
+        out.truncate(end)
+        raise
 
 
 def tally_predictions(path: Path) -> tuple[dict[str, int], dict[str, int]]:
@@ -114,7 +128,7 @@ def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     with Recognizer.load(c["library"], method=str(c.get("method", "thor2")), workers=int(c.get("workers", 1)),
                          fusion=str(c.get("fusion", "final")), layer_source=str(c.get("layer_source", "view")),
                          rules=c.get("rules"), colornet_dir=c.get("colornet_dir")) as rec, \
-            open(pred_path, "w") as out:
+            open(pred_path, "wb", buffering=0) as out:
         bar = tqdm(fids, desc="frames", unit="frame", disable=not bool(c.get("progress", True)))
         try:
             for fid in bar:
@@ -133,9 +147,9 @@ def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                 if bool(c.get("images", True)):
                     _write_png(img_dir / (fid.replace("/", "_") + ".png"),
                                annotate(frame.rgb, frame.labels, recs, truth))
-                out.write(json.dumps({"frame_id": fid, "tags": to_plain(dict(frame.tags)), "objects": objs},
-                                     sort_keys=True, default=str) + "\n")
-                out.flush()
+                line = json.dumps({"frame_id": fid, "tags": to_plain(dict(frame.tags)), "objects": objs},
+                                  sort_keys=True, default=str) + "\n"
+                append_line(out, line.encode(), pred_path)
         except (KeyboardInterrupt, Interrupted) as e:
             interrupted, stop = True, e
         finally:

@@ -13,6 +13,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Mapping
 
+from .errors import disk_full_as_error
+
 _PACKAGES = (
     "thor2exp", "numpy", "scipy", "torch", "lightning", "torchmetrics", "hydra-core", "omegaconf", "open3d-cpu",
     "kmapper", "colour-science", "gudhi", "persim", "scikit-learn", "opencv-python-headless", "wandb",
@@ -47,33 +49,37 @@ def atomic_write_bytes(path: Path, data: bytes, unchanged_ok: bool = False) -> b
 
     The file gets mode 0644 (readable by all, like a plain ``open``), not ``mkstemp``'s private 0600. With
     ``unchanged_ok`` an existing file with identical bytes is left alone (its mtime too, which keeps input
-    manifests and cache keys stable). Returns whether the file was written.
+    manifests and cache keys stable). Returns whether the file was written. A full disk raises
+    :class:`~thor2exp.errors.DiskFullError` naming ``path``, and the temporary file is gone.
     """
     path = Path(path)
     if unchanged_ok and path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:
         return False
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = write_temp_beside(path, data)
-    try:
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with disk_full_as_error(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = write_temp_beside(path, data)
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
     return True
 
 
 def write_temp_beside(path: Path, data: bytes) -> Path:
     """Write ``data`` to a new hidden temporary file in ``path``'s folder (mode 0644) and return its path; the
-    caller ``os.replace``-s it onto ``path`` (several at once for all-or-nothing groups of files)."""
+    caller ``os.replace``-s it onto ``path`` (several at once for all-or-nothing groups of files). A full disk
+    raises :class:`~thor2exp.errors.DiskFullError` naming ``path`` and leaves no temporary file."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with disk_full_as_error(path):
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.chmod(tmp, 0o644)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
     return Path(tmp)
 
 

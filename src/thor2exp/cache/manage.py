@@ -196,14 +196,26 @@ def gc(cache_root: str | Path, runs: Iterable[str | Path], *, dry_run: bool = Tr
     if not dry_run:
         root = Path(cache_root)
         for leftover in (root.glob("*/.gc-*") if root.is_dir() else ()):  # an earlier gc that was interrupted
-            shutil.rmtree(leftover, ignore_errors=True)
+            if leftover.is_symlink():
+                target = leftover.parent / os.readlink(leftover)
+                leftover.unlink()
+                shutil.rmtree(target, ignore_errors=True)
+            else:
+                shutil.rmtree(leftover, ignore_errors=True)
     return rep
 
 
 def _delete(path: Path) -> None:
-    """Rename the entry out of sight first (atomic: no reader ever sees half an entry), then remove it."""
+    """Rename the entry out of sight first (atomic: no reader ever sees half an entry), then remove it. An entry
+    that is a link to a version folder (a colour network, :meth:`thor2exp.color.ColorNetwork.save`) loses its link
+    first, then the folder."""
+    target = path.parent / os.readlink(path) if path.is_symlink() else None
     trash = path.parent / f".gc-{path.name}-{uuid.uuid4().hex[:8]}"
     os.replace(path, trash)
+    if target is not None:
+        trash.unlink()
+        shutil.rmtree(target, ignore_errors=True)
+        return
     shutil.rmtree(trash)
 
 

@@ -27,13 +27,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import CacheError, ConfigError, SkipCounter
+from ..errors import CacheError, ConfigError, SkipCounter, Thor2Error
 from . import core
 from .core import (COMPLETE, META, STAMPS, UNIT_JSON, VERIFY_LEVELS, CacheStage, CacheWarning, UnitInputs,
                    UnitResult, changed_inputs, parse_shard, read_json, resolve_entry, write_json)
 from .units import clean_stale_temps, is_stale, unit_stamp, verify_unit, write_unit
 
 __all__ = ["PrepareReport", "prepare"]
+
+
+class WorkerTraceback(Exception):
+    """The traceback of an error raised in a worker process, chained to it as its cause (shown in the log)."""
 
 
 def _compute_and_write(stage: CacheStage, unit: str, units_dir: Path, inputs: UnitInputs | None) -> dict[str, Any]:
@@ -161,7 +165,10 @@ def _run_units(stage: CacheStage, todo: list[str], units_dir: Path, workers: int
                         continue
                 if msg[0] == "error":
                     _, unit, exc, tb = msg
-                    sys.stderr.write(f"stage {stage.name}: unit {unit} failed in a worker:\n{tb}")
+                    if isinstance(exc, Thor2Error):  # a typed error is one line; its worker traceback goes along
+                        exc.__cause__ = WorkerTraceback(f"unit {unit} failed in a worker:\n{tb}")  # (to the log)
+                    else:
+                        sys.stderr.write(f"stage {stage.name}: unit {unit} failed in a worker:\n{tb}")
                     raise exc
                 _, unit, s = msg
                 pending.discard(unit)
@@ -175,6 +182,8 @@ def _run_units(stage: CacheStage, todo: list[str], units_dir: Path, workers: int
                     p.terminate()
             for p in procs:
                 p.join(timeout=10)
+            if not any(p.is_alive() for p in procs):
+                clean_stale_temps(units_dir)  # the temporary folders of workers stopped mid-unit
             tasks.cancel_join_thread()  # unconsumed unit names (after an error) must not block our exit
             tasks.close()
             results.close()

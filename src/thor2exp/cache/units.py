@@ -1,18 +1,28 @@
-"""Writing and verifying one unit: atomic unit folders, ``unit.json`` records, CRC-32 checks, stale temps."""
+"""Writing and verifying one unit: atomic unit folders, ``unit.json`` records, CRC-32 checks, stale temps.
+
+A unit is written into a temporary folder whose *name* says who writes it (``.tmp-<unit>.<host>.<pid>.<start>.<r>``:
+a hash of the host name, the writer's process id and start time, a random part), so the folder and its owner come
+into existence in one ``mkdir``: another process cleaning stale folders (:func:`clean_stale_temps`) can never take
+a live writer's folder for an orphan. Folders of an older layout (``.tmp-<unit>-<random>`` with an ``owner.json``)
+are judged by that file, or, without one, kept for :data:`STALE_GRACE_S` after their last change.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import shutil
 import socket
+import time
 import uuid
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..errors import CacheError, ConfigError
+from ..errors import CacheError, ConfigError, disk_full_as_error
 from . import core
 from .core import EXTRA_JSON, UNIT_JSON, VERIFY_LEVELS, UnitInputs, UnitResult, check_name, jsonable, read_json, \
     write_json
@@ -23,7 +33,9 @@ def write_unit(units_dir: Path, unit: str, result: UnitResult, inputs: UnitInput
 
     Arrays are stored exactly as given (the stage picks float32 / float64). ``inputs``: the unit's input
     fingerprint (recorded, so a later run recomputes the unit only when its inputs changed). Raises
-    :class:`CacheError` for object arrays or inconsistent first dimensions.
+    :class:`CacheError` for object arrays or inconsistent first dimensions, and
+    :class:`~thor2exp.errors.DiskFullError` naming the unit folder when the disk is full (the temporary folder is
+    removed).
     """
     check_name("unit", unit)
     units_dir = Path(units_dir)
@@ -38,33 +50,33 @@ def write_unit(units_dir: Path, unit: str, result: UnitResult, inputs: UnitInput
         check_name("array", k)
         if v.dtype.hasobject or v.dtype.kind not in "biuf":
             raise CacheError(f"unit {unit}: array {k!r} has dtype {v.dtype}; only bool/int/float are cached")
-    tmp = units_dir / f".tmp-{unit}-{uuid.uuid4().hex[:12]}"
-    tmp.mkdir()
+    final = units_dir / unit
+    tmp = units_dir / temp_name(unit)
     try:
-        write_json(tmp / "owner.json", {"host": socket.gethostname(), "pid": os.getpid()})
-        record: dict[str, Any] = {"unit": unit, "n": int(next(iter(lengths.values()))), "arrays": {}}
-        for k, v in sorted(arrays.items()):
-            p = tmp / f"{k}.npy"
-            np.save(p, v, allow_pickle=False)
-            record["arrays"][k] = {"file": p.name, "dtype": v.dtype.str, "shape": list(v.shape),
-                                   "bytes": p.stat().st_size, "crc32": core.crc32_file(p)}
-        extra_text = json.dumps(jsonable(dict(result.extra)), sort_keys=True)
-        (tmp / EXTRA_JSON).write_text(extra_text)
-        record["extra"] = {"bytes": len(extra_text.encode()), "crc32": core.crc32_file(tmp / EXTRA_JSON)}
-        record["skips"] = result.skips.to_dict()
-        if inputs is not None:
-            record["inputs"] = inputs.to_dict()
-        write_json(tmp / UNIT_JSON, record)  # last: a unit folder without it is partial
-        (tmp / "owner.json").unlink()
-        final = units_dir / unit
-        try:
-            os.replace(tmp, final)
-        except OSError:
-            # Another process wrote this unit meanwhile (units are deterministic: same content); prepare()
-            # deletes corrupt and stale units before recomputing them, so an existing folder here is a finished one.
-            if not (final / UNIT_JSON).is_file():
-                raise
-            shutil.rmtree(tmp, ignore_errors=True)
+        with disk_full_as_error(final):
+            tmp.mkdir()  # the name carries the owner: at no moment can a cleaner take it for an orphan
+            record: dict[str, Any] = {"unit": unit, "n": int(next(iter(lengths.values()))), "arrays": {}}
+            for k, v in sorted(arrays.items()):
+                p = tmp / f"{k}.npy"
+                np.save(p, v, allow_pickle=False)
+                record["arrays"][k] = {"file": p.name, "dtype": v.dtype.str, "shape": list(v.shape),
+                                       "bytes": p.stat().st_size, "crc32": core.crc32_file(p)}
+            extra_text = json.dumps(jsonable(dict(result.extra)), sort_keys=True)
+            (tmp / EXTRA_JSON).write_text(extra_text)
+            record["extra"] = {"bytes": len(extra_text.encode()), "crc32": core.crc32_file(tmp / EXTRA_JSON)}
+            record["skips"] = result.skips.to_dict()
+            if inputs is not None:
+                record["inputs"] = inputs.to_dict()
+            write_json(tmp / UNIT_JSON, record)  # last: a unit folder without it is partial
+            try:
+                os.replace(tmp, final)
+            except OSError:
+                # Another process wrote this unit meanwhile (units are deterministic: same content); prepare()
+                # deletes corrupt and stale units before recomputing them, so an existing folder here is a
+                # finished one.
+                if not (final / UNIT_JSON).is_file():
+                    raise
+                shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -160,30 +172,78 @@ def load_npy(p: Path, a: Mapping[str, Any], mmap: bool) -> np.ndarray:
     return arr
 
 
+#: A temporary unit folder of the older layout without an ``owner.json`` counts as live this long after its last
+#: change (its writer may be between ``mkdir`` and writing the file); folders of the current layout carry their
+#: owner in their name and need no grace period.
+STALE_GRACE_S = 3600.0
+
+_TEMP_RE = re.compile(r"^\.tmp-(?P<unit>[A-Za-z0-9][A-Za-z0-9_\-]*)\.(?P<host>[0-9a-f]{8})\.(?P<pid>\d+)\."
+                      r"(?P<start>\d+)\.(?P<rand>[0-9a-f]+)$")
+
+
+def host_tag(host: str | None = None) -> str:
+    """8 hex digits naming a host in temporary folder names (a hash: host names may hold any character)."""
+    return hashlib.sha256((socket.gethostname() if host is None else host).encode()).hexdigest()[:8]
+
+
+def process_start(pid: int) -> int:
+    """The start time of process ``pid`` in clock ticks since boot (Linux ``/proc/<pid>/stat``, field 22), so a
+    recycled pid is not taken for the writer; 0 where ``/proc`` is not available or the process is gone."""
+    try:
+        with open(f"/proc/{int(pid)}/stat", "rb") as f:
+            stat = f.read().decode("ascii", "replace")
+        return int(stat[stat.rindex(")") + 2:].split()[19])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def temp_name(unit: str) -> str:
+    """The name of this process's temporary folder for ``unit``: ``.tmp-<unit>.<host>.<pid>.<start>.<random>``."""
+    pid = os.getpid()
+    return f".tmp-{unit}.{host_tag()}.{pid}.{process_start(pid)}.{uuid.uuid4().hex[:8]}"
+
+
+def temp_is_live(p: Path, now: float | None = None) -> bool:
+    """Whether the temporary unit folder ``p`` may belong to a live writer: one of another host (not ours to
+    judge), or of this host whose process (pid and start time) is alive; a folder of the older layout is judged
+    by its ``owner.json``, or, without one, is live for :data:`STALE_GRACE_S` after its last change."""
+    m = _TEMP_RE.match(p.name)
+    if m is not None:
+        if m["host"] != host_tag():
+            return True
+        pid, start = int(m["pid"]), int(m["start"])
+        if not pid_alive(pid):
+            return False
+        return start == 0 or process_start(pid) in (0, start)
+    try:
+        owner = read_json(p / "owner.json")
+    except FileNotFoundError:
+        try:
+            age = (time.time() if now is None else now) - p.stat().st_mtime
+        except FileNotFoundError:
+            return False  # gone meanwhile (renamed into place or removed)
+        return age < STALE_GRACE_S
+    except (OSError, ValueError):
+        return True  # unreadable: leave it alone
+    if not isinstance(owner, dict):
+        return True
+    return owner.get("host") != socket.gethostname() or pid_alive(int(owner.get("pid", -1)))
+
+
 def live_writers(units_dir: Path) -> list[Path]:
     """Temporary unit folders of live writers on this host (or of another host: not ours to judge)."""
     if not units_dir.is_dir():
         return []
-    host = socket.gethostname()
-    out = []
-    for p in units_dir.glob(".tmp-*"):
-        try:
-            owner = read_json(p / "owner.json")
-        except (OSError, ValueError):
-            continue
-        if owner.get("host") != host or pid_alive(int(owner.get("pid", -1))):
-            out.append(p)
-    return out
+    return [p for p in units_dir.glob(".tmp-*") if temp_is_live(p)]
 
 
 def clean_stale_temps(units_dir: Path) -> int:
     """Remove temporary unit folders left by dead processes of this host; returns how many."""
     if not units_dir.is_dir():
         return 0
-    keep = set(live_writers(units_dir))
     removed = 0
     for p in units_dir.glob(".tmp-*"):
-        if p in keep:
+        if temp_is_live(p):
             continue  # a live writer (another shard on this host) or another machine's
         shutil.rmtree(p, ignore_errors=True)
         removed += 1

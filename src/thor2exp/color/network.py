@@ -20,7 +20,9 @@ Build steps (each a pure function of :class:`ColorNetworkParams`):
    colours (see :func:`thor2exp.color.membership.build_lut`), stored as a uint16 LUT of "membership-set ids" and
    a (n_sets, n_c) table of distinct region sets (set 0 = no region).
 
-The artifact is a folder ``<cache>/<key>/`` with ``network.npz`` (arrays, no pickle) and ``meta.json``.
+The artifact is a folder ``<cache>/<key>/`` with ``network.npz`` (arrays, no pickle) and ``meta.json``; ``save``
+makes ``<cache>/<key>`` a symbolic link to a hidden version folder beside it, swapped atomically, so that a reader
+never sees the folder missing while another process replaces it.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from ..config import params_to_dict
-from ..errors import ConfigError, DatasetError
+from ..errors import ConfigError, DatasetError, disk_full_as_error
 from ..runinfo import atomic_write_text
 from .lab import N_SRGB, hyab, lab_to_srgb_uint8, lens, rgb_index, srgb_grid, srgb_to_lab
 from .mapper import Cover, cluster_cover, cyclic_edges, fit_cover, make_nodes, nerve_edges, similarity_matrix
@@ -172,41 +174,86 @@ class ColorNetwork:
 
     # ---- persistence -----------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
-        """Write ``network.npz`` + ``meta.json`` into the folder ``path`` atomically (a temporary sibling folder
-        renamed into place; an existing folder is replaced). Returns ``path``."""
+        """Write ``network.npz`` + ``meta.json`` so that ``path`` names a complete folder of them; returns ``path``.
+
+        The files go into a new hidden version folder beside ``path`` (``.<name>.<random>.v``) and ``path``
+        becomes a relative symbolic link to it, swapped in with one ``rename(2)`` over the old link: a reader
+        (:meth:`load`, another process) always finds a complete network at ``path``, the old one or the new one,
+        never no folder. The replaced version folder is then removed (a reader that resolved the old link a
+        moment before retries, see :meth:`load`). A ``path`` that is a real folder (written before this layout)
+        is moved into a version folder first (the one step at which it is briefly absent; :meth:`load` waits for
+        the link then). A full disk raises :class:`~thor2exp.errors.DiskFullError` naming ``path`` and leaves no
+        temporary folder.
+        """
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
-        try:
-            np.savez_compressed(tmp / "network.npz", **self._a)
-            meta = dict(self._meta, complete=True)
-            atomic_write_text(tmp / "meta.json", json.dumps(meta, indent=1, sort_keys=True))
-            old = None
-            if path.exists():
-                old = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".old"))
-                os.replace(path, old / "x")
-            os.replace(tmp, path)
-            if old is not None:
+        with disk_full_as_error(path):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            _remove_stale_versions(path)
+            tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+            version = tmp.with_name(tmp.name[:-len(".tmp")] + VERSION_SUFFIX)
+            link = tmp.with_name(tmp.name[:-len(".tmp")] + ".lnk")
+            legacy = None
+            try:
+                np.savez_compressed(tmp / "network.npz", **self._a)
+                meta = dict(self._meta, complete=True)
+                atomic_write_text(tmp / "meta.json", json.dumps(meta, indent=1, sort_keys=True))
+                os.chmod(tmp, 0o755)  # mkdtemp's 0700 would hide a shared cache from the group
+                os.replace(tmp, version)
+                os.symlink(version.name, link)
+                old = _link_target(path)
+                if path.is_dir() and not path.is_symlink():  # the older layout: a real folder
+                    legacy = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=VERSION_SUFFIX))
+                    os.replace(path, legacy / "x")
+                    old = legacy
+                os.replace(link, path)  # atomic: readers see the old network or the new one
+            except BaseException:
+                if link.is_symlink():
+                    link.unlink()
+                if legacy is not None and (legacy / "x").is_dir() and not os.path.lexists(path):
+                    os.replace(legacy / "x", path)  # put the older folder back
+                if legacy is not None:
+                    shutil.rmtree(legacy, ignore_errors=True)
+                if _link_target(path) != version:
+                    shutil.rmtree(version, ignore_errors=True)
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            if old is not None and old != version and old.parent == path.parent \
+                    and old.name.startswith(f".{path.name}.") and old.name.endswith(VERSION_SUFFIX):
                 shutil.rmtree(old, ignore_errors=True)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ColorNetwork":
         """Load a folder written by :meth:`save`. Raises :class:`DatasetError` naming the file when it is
-        missing, incomplete, corrupt or of another format version (rebuild it with ``get_or_build``)."""
+        missing, incomplete, corrupt or of another format version (rebuild it with ``get_or_build``).
+
+        ``path`` is resolved once per attempt (both files are read from the same version folder); if a
+        concurrent :meth:`save` removed that version between the resolution and the reads, the link is read
+        again (a few attempts), so a reader never fails because of a concurrent save."""
         path = Path(path)
-        meta_path, npz_path = path / "meta.json", path / "network.npz"
-        for p in (meta_path, npz_path):
-            if not p.is_file():
+        for attempt in range(LOAD_ATTEMPTS):
+            folder = path.parent / os.readlink(path) if path.is_symlink() else path
+            try:
+                return cls._load_folder(folder, shown=path)
+            except DatasetError:
+                if attempt + 1 < LOAD_ATTEMPTS and _save_in_progress(path, folder):
+                    time.sleep(0.05 * (attempt + 1))
+                    continue
+                raise
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    @classmethod
+    def _load_folder(cls, folder: Path, shown: Path) -> "ColorNetwork":
+        meta_path, npz_path = shown / "meta.json", shown / "network.npz"
+        for p, real in ((meta_path, folder / "meta.json"), (npz_path, folder / "network.npz")):
+            if not real.is_file():
                 raise DatasetError(p, "missing; expected a colour network folder written by ColorNetwork.save")
         try:
-            meta = json.loads(meta_path.read_text())
+            meta = json.loads((folder / "meta.json").read_text())
         except (OSError, ValueError) as e:
             raise DatasetError(meta_path, f"unreadable JSON ({e}); {REBUILD_HINT}") from e
-        if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION or not meta.get("complete"):
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION \
+                or not meta.get("complete"):
             raise DatasetError(meta_path, f"not a complete {FORMAT} v{FORMAT_VERSION} artifact; "
                                           f"{REBUILD_HINT}")
         try:
@@ -214,7 +261,7 @@ class ColorNetwork:
         except (KeyError, TypeError, ConfigError) as e:
             raise DatasetError(meta_path, f"bad 'params' ({e}); {REBUILD_HINT}") from e
         try:
-            with np.load(npz_path, allow_pickle=False) as z:
+            with np.load(folder / "network.npz", allow_pickle=False) as z:
                 arrays = {k: z[k] for k in _ARRAYS}
         except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as e:
             raise DatasetError(npz_path, f"corrupt or incomplete ({e}); {REBUILD_HINT}") from e
@@ -330,6 +377,46 @@ class ColorNetwork:
                 f"coverage={self.coverage:.4f})")
 
 
+#: Suffix of the version folders that a saved network's link points to (``.<key>.<random>.v``).
+VERSION_SUFFIX = ".v"
+#: Attempts of :meth:`ColorNetwork.load` when a concurrent save replaced the version it was reading.
+LOAD_ATTEMPTS = 5
+#: A version or temporary folder of a network that is not linked is removed by the next save after this long
+#: (a finished version is linked within milliseconds; a temporary folder lives for one build's save).
+STALE_VERSION_S = 3600.0
+
+
+def _link_target(path: Path) -> Path | None:
+    """The folder the link ``path`` points to (None when ``path`` is not a link)."""
+    try:
+        return path.parent / os.readlink(path)
+    except OSError:
+        return None
+
+
+def _save_in_progress(path: Path, folder: Path) -> bool:
+    """Whether a failed read of ``folder`` may be a concurrent save's doing: the link moved on, the version read
+    was removed, or a folder of the older layout is briefly absent while being replaced."""
+    if path.is_symlink():
+        return _link_target(path) != folder or not folder.exists()
+    return not path.exists() and any(path.parent.glob(f".{path.name}.*{VERSION_SUFFIX}"))
+
+
+def _remove_stale_versions(path: Path, now: float | None = None) -> None:
+    """Remove version and temporary folders of ``path`` that are not linked and older than STALE_VERSION_S (left
+    by an interrupted or concurrent save)."""
+    now = time.time() if now is None else now
+    current = _link_target(path)
+    for p in path.parent.glob(f".{path.name}.*"):
+        if p == current or not (p.name.endswith(VERSION_SUFFIX) or p.name.endswith(".tmp")):
+            continue
+        try:
+            if now - p.lstat().st_mtime > STALE_VERSION_S:
+                shutil.rmtree(p, ignore_errors=True)
+        except OSError:
+            continue
+
+
 #: What :meth:`ColorNetwork.load` suggests for a broken artifact (``get_or_build`` rebuilds it without asking).
 REBUILD_HINT = "delete the folder to rebuild it (thor2-colornet or get_or_build rebuilds a missing one)"
 
@@ -357,6 +444,13 @@ def get_or_build(params: ColorNetworkParams | None = None, cache_dir: str | os.P
         except DatasetError as e:  # get_or_build rebuilds it itself: the load hint would contradict that
             warnings.warn(f"{e.path}: {e.problem.replace('; ' + REBUILD_HINT, '')}; rebuilding it")
     net = ColorNetwork.build(params, progress=progress, workers=workers)
+    if path.exists():  # another process finished the same network meanwhile: keep its copy (same content)
+        try:
+            other = ColorNetwork.load(path)
+            if other.key == key and other.params == params:
+                return net
+        except DatasetError:
+            pass
     try:
         net.save(path)
     except OSError:

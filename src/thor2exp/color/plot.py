@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..runinfo import atomic_write_bytes
 from .network import ColorNetwork
 
 
@@ -89,7 +90,10 @@ def draw_network(net: ColorNetwork, path: str | os.PathLike, title: str | None =
                           f"({int(kind.sum())} cyclic), coverage {100 * net.coverage:.3f} %")
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())  # no torn PNG; a full disk raises DiskFullError naming it
     return path

@@ -20,6 +20,7 @@ from typing import Mapping
 import numpy as np
 
 from ..errors import DatasetError
+from ..runinfo import atomic_write_bytes
 from .frames import FrameDecodeError
 
 __all__ = ["PCDHeader", "read_pcd_header", "read_pcd", "read_organized_points", "write_pcd", "pack_rgb",
@@ -237,7 +238,7 @@ def write_pcd(path: Path, fields: Mapping[str, np.ndarray], width: int, height: 
         rec = np.empty(n, dtype=np.dtype([(nm, a.dtype) for nm, a in zip(names, arrays)]))
         for nm, a in zip(names, arrays):
             rec[nm] = a
-        path.write_bytes(header.encode("ascii") + rec.tobytes())
+        atomic_write_bytes(path, header.encode("ascii") + rec.tobytes())
     elif data == "ascii":
         cols = []
         for nm, a in zip(names, arrays):
@@ -248,6 +249,6 @@ def write_pcd(path: Path, fields: Mapping[str, np.ndarray], width: int, height: 
             else:
                 cols.append([str(int(v)) for v in a])
         body = "\n".join(" ".join(row) for row in zip(*cols)) + "\n"
-        path.write_bytes(header.encode("ascii") + body.encode("ascii"))
+        atomic_write_bytes(path, header.encode("ascii") + body.encode("ascii"))
     else:
         raise ValueError(f"data must be 'ascii' or 'binary', got {data!r}")

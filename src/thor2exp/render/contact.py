@@ -19,6 +19,7 @@ import numpy as np
 import yaml
 
 from ..errors import ConfigError
+from ..runinfo import atomic_write_bytes
 from ..formats import uwis as uwis_layout
 from ..formats import views as views_layout
 
@@ -232,7 +233,5 @@ def write_contact_sheet(path: Path, views_root: Path | None = None, scenes_root:
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(sheet[:, :, ::-1]))
     if not ok:  # pragma: no cover
         raise OSError(f"cannot encode {path}")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(path)
+    atomic_write_bytes(path, buf.tobytes())
     return path
