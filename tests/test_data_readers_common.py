@@ -87,6 +87,30 @@ def test_image_decoding(tmp_path):
         read_json(tmp_path / "t.json", error=DatasetError)
 
 
+def test_jpeg_bytes_under_a_png_name_are_refused_naming_the_file(tmp_path):
+    """docs/datasets.md: a file is judged by its bytes; JPEG in a .png is refused by every image reader (lossy,
+    decoder-dependent), while a real .jpg name is left to OpenCV (no reader of the layouts expects one)."""
+    from thor2exp.data.imageio import read_image
+
+    rgb = np.zeros((6, 8, 3), np.uint8)
+    rgb[:, :4] = (200, 40, 10)
+    ok, jpg = cv2.imencode(".jpg", rgb)
+    assert ok
+    fake = tmp_path / "000000_rgb.png"
+    fake.write_bytes(jpg.tobytes())
+    for read in (read_rgb, read_image, read_mask, read_label_image, lambda p: read_depth_m(p, units_per_m=1000)):
+        with pytest.raises(FrameDecodeError, match="000000_rgb.png: holds JPEG data under a .png name") as ei:
+            read(fake)
+        assert ei.value.path == str(fake) and "convert it to a real PNG" in str(ei.value)
+    with pytest.raises(DatasetError, match="JPEG"):
+        read_rgb(fake, error=DatasetError)
+    real = tmp_path / "photo.jpg"
+    real.write_bytes(jpg.tobytes())
+    assert read_rgb(real).shape == (6, 8, 3)
+    cv2.imwrite(str(fake), rgb[:, :, ::-1])  # converted back to PNG: read exactly
+    np.testing.assert_array_equal(read_rgb(fake), rgb)
+
+
 def test_record_skips_and_load_or_skip(tmp_path):
     make_uwis_tree(tmp_path, videos=(41,), frames=1, objects=(("mug", 1), ("teapot", 2)), size=(64, 48),
                    dataset_yaml={"classes": ["mug"], "intrinsics": small_intrinsics().to_dict()})

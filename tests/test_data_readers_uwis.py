@@ -193,6 +193,14 @@ def _corrupt_case(tmp_path, what):
         (images / "000001_poses.yaml").write_text("mug: {label: 1\nbowl: [")
     elif what == "poses_label":
         (images / "000001_poses.yaml").write_text("mug: {label: one}\n")
+    elif what in ("jpeg_rgb", "jpeg_labels"):  # JPEG bytes under the layout's .png names (imageio: refused)
+        import cv2
+
+        name = "000001_rgb.png" if what == "jpeg_rgb" else "000001_labels.png"
+        img = cv2.imread(str(images / name), cv2.IMREAD_UNCHANGED)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 100])
+        assert ok and buf.tobytes()[:3] == b"\xff\xd8\xff"
+        (images / name).write_bytes(buf.tobytes())
     return images
 
 
@@ -203,6 +211,8 @@ def _corrupt_case(tmp_path, what):
     ("shape", "expected 64x48", 2),
     ("poses_yaml", "malformed YAML", 1),
     ("poses_label", "expected an integer", 1),
+    ("jpeg_rgb", "000001_rgb.png: holds JPEG data under a .png name", 2),
+    ("jpeg_labels", "000001_labels.png: holds JPEG data under a .png name", 2),
 ])
 def test_corrupt_frame_is_counted_or_raised(tmp_path, what, match, n_counted):
     make_uwis_tree(tmp_path, videos=(41,), frames=2, **SMALL)

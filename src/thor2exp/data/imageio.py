@@ -9,6 +9,11 @@ red and blue channels were swapped when they were written.
 
 Every function raises ``error(path, problem)``; readers pass :class:`~thor2exp.data.frames.FrameDecodeError`
 for per-frame files (counted when lenient) and :class:`~thor2exp.errors.DatasetError` for root files.
+
+A file named ``.png`` must hold PNG data: JPEG bytes under a ``.png`` name (a converted or mislabelled file) are
+refused naming the file, for every kind of image. JPEG is lossy (label ids and depth values would be altered, colours
+shifted) and its decoders differ between libjpeg builds, so descriptors made from it would be neither faithful nor
+reproducible across machines; convert the file to PNG. (Files are recognised by their first bytes, not their names.)
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from ..errors import DatasetError
 from .frames import FrameDecodeError
 from .pngdecode import decode_png
 
-__all__ = ["read_image", "read_rgb", "read_depth_m", "depth_to_m", "read_label_image", "read_mask", "read_yaml",
+__all__ = ["check_not_jpeg", "read_image", "read_rgb", "read_depth_m", "depth_to_m", "read_label_image", "read_mask", "read_yaml",
            "read_json", "label_ids"]
 
 
@@ -40,26 +45,50 @@ def label_ids(labels: np.ndarray) -> list[int]:
     return [int(k) for k in np.flatnonzero(counts) if k > 0]
 
 
+#: The first bytes of a JPEG file (SOI marker + the first marker's 0xFF).
+JPEG_MAGIC = b"\xff\xd8\xff"
+
+
+def check_not_jpeg(path: Path, head: bytes, error: type[DatasetError]) -> None:
+    """Refuse JPEG data in a file named ``.png`` (module docstring): ``head`` = the file's first bytes."""
+    if path.suffix.lower() == ".png" and head[:3] == JPEG_MAGIC:
+        raise error(path, "holds JPEG data under a .png name; JPEG is lossy (colours, depth and label values are "
+                          "altered) and decodes differently between libjpeg builds: convert it to a real PNG, e.g. "
+                          "python -c \"import cv2, sys; cv2.imwrite(sys.argv[1], cv2.imread(sys.argv[1], -1))\" FILE")
+
+
+def _head(path: Path, n: int = 8) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read(n)
+    except OSError:
+        return b""
+
+
 def read_image(path: Path, error: type[DatasetError] = FrameDecodeError) -> np.ndarray:
-    """Raw ``cv2.imread(IMREAD_UNCHANGED)`` array; raises ``error`` when the file is missing or undecodable."""
+    """Raw ``cv2.imread(IMREAD_UNCHANGED)`` array; raises ``error`` when the file is missing or undecodable, or
+    when a ``.png`` file holds JPEG data."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "file is missing")
+    check_not_jpeg(path, _head(path), error)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         raise error(path, "cannot be decoded as an image (corrupt or truncated file); re-extract or re-render it")
     return img
 
 
-def _fast_png(path: Path) -> np.ndarray | None:
+def _fast_png(path: Path, error: type[DatasetError] = FrameDecodeError) -> np.ndarray | None:
     """:func:`~thor2exp.data.pngdecode.decode_png` of a ``.png`` file (8-bit RGB in R, G, B order, 8/16-bit grey;
-    libdeflate + libspng outside the GIL), or None: another kind of file, unreadable, or a PNG it leaves to OpenCV."""
+    libdeflate + libspng outside the GIL), or None: another kind of file, unreadable, or a PNG it leaves to OpenCV.
+    JPEG data in a ``.png`` file raises ``error``."""
     if path.suffix.lower() != ".png":
         return None
     try:
         data = path.read_bytes()
     except OSError:
         return None
+    check_not_jpeg(path, data[:8], error)
     return decode_png(data)
 
 
@@ -67,7 +96,7 @@ def _decode(path: Path, error: type[DatasetError]) -> tuple[np.ndarray, bool]:
     """(pixels, colour in R, G, B order) of an image file: the fast PNG path where it applies, else OpenCV's
     ``imread(IMREAD_UNCHANGED)`` (B, G, R), which also reports missing and corrupt files."""
     path = Path(path)
-    fast = _fast_png(path)
+    fast = _fast_png(path, error)
     if fast is not None:
         return fast, True
     return read_image(path, error), False
