@@ -45,3 +45,7 @@ vit: null                  # a thor2-vit model folder (model.json) or run folder
                            # on the crops of the same objects; all methods are then scored on their common objects)
 vit_batch_size: 32         # crops per ViT forward pass
 ablation: thor2            # set by the ablation config (recorded in run_info.json)
+
+hydra:
+  job:
+    name: thor2-eval       # the run's log file: <run folder>/thor2-eval.log

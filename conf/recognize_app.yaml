@@ -24,3 +24,7 @@ dataset: {}                # extra UWISReader arguments (classes, intrinsics, de
 images: true               # annotated PNGs (green = correct, red = wrong, yellow = no ground truth, grey = not recognised)
 max_frames: null           # only the first N frames (sorted ids)
 progress: true
+
+hydra:
+  job:
+    name: thor2-recognize  # the run's log file: <run folder>/thor2-recognize.log

@@ -65,3 +65,7 @@ num_workers: 0
 prepare_workers: 1
 progress: true
 strict: false
+
+hydra:
+  job:
+    name: thor2-vit        # the run's log file: <run folder>/thor2-vit.log

@@ -247,6 +247,23 @@ def test_lightning_test_loop(setup):
                           pred.max_layers)
     for m in res.methods:
         np.testing.assert_array_equal(res.methods[m].label, ref.methods[m].label)
+    # thor2-eval's Trainer-free loop (thor2exp.eval.module.predict) decides exactly as trainer.predict does
+    from thor2exp.eval.module import predict
+
+    dm.setup("predict")
+    runs = []
+    for use_trainer in (True, False):
+        m2 = EvalModule(pred, objects_from_records(dm.records), EvalParams(bootstrap_resamples=100), possible,
+                        pred.max_layers)
+        if use_trainer:
+            trainer.predict(m2, dataloaders=dm.predict_dataloader(), return_predictions=False)
+            runs.append(m2.result)
+        else:
+            runs.append(predict(m2, dm.predict_dataloader()))
+    assert runs[0].metrics == runs[1].metrics
+    for m in runs[0].methods:
+        np.testing.assert_array_equal(runs[0].methods[m].label, runs[1].methods[m].label)
+        np.testing.assert_array_equal(runs[0].methods[m].prob, runs[1].methods[m].prob)
 
 
 def _dims(base: Path) -> Path:
@@ -264,14 +281,19 @@ def test_subprocess_cli(setup, vit_run, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "accuracy (%)" in proc.stdout and "thor2" in proc.stdout
     assert "note vit:" in proc.stdout and "McNemar vit_vs_thor2" in proc.stdout
+    # it trains nothing: none of Lightning's Trainer lines (GPU / TPU available, tips, deprecations), no INFO records
+    out = proc.stdout + proc.stderr
+    for noise in ("GPU available", "TPU available", "litlogger", "LeafSpec", "[INFO]", "Trainer"):
+        assert noise not in out, (noise, out[-3000:])
     runs = list((tmp_path / "out" / "eval_app").glob("*/metrics.json"))
     assert len(runs) == 1
+    assert (runs[0].parent / "thor2-eval.log").is_file()  # the log is named after the app (hydra.job.name)
     doc = json.loads(runs[0].read_text())
     assert doc["settings"]["fusion"] == "per_set" and "vit" in doc["methods"]
     bad = subprocess.run([sys.executable, "-c", "from thor2exp.cli import evaluate; evaluate()",
                           *eval_over(setup, "eval.fusoin=mean")], capture_output=True, text=True, env=env, cwd=ROOT,
                          timeout=120)
-    assert bad.returncode != 0 and "fusoin" in bad.stderr
+    assert bad.returncode == 2 and "fusoin" in bad.stderr and "Traceback" not in bad.stderr
 
 
 @pytest.mark.parametrize("name", ABLATIONS)

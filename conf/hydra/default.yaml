@@ -8,3 +8,9 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
+# The console shows the apps' own lines and warnings; INFO records (build steps, library details) go to the run's
+# log file only (<run folder>/<app>.log keeps everything at INFO).
+job_logging:
+  handlers:
+    console:
+      level: WARNING

@@ -9,8 +9,9 @@
 4. with ``vit=<thor2-vit model or run folder>``: the ViT predicts the crops of the same objects
    (:func:`~thor2exp.eval.vit.vit_method`, crop cache beside the descriptor cache) and becomes the method ``vit``;
    every method is then scored on the objects all of them decide (docs/eval.md);
-5. ``trainer.predict`` of :class:`~thor2exp.eval.module.EvalModule` fills the per-set softmax batch by batch; the
-   decision of every method runs once over all objects;
+5. :func:`~thor2exp.eval.module.predict` (the hooks of ``trainer.predict`` without a Lightning Trainer: nothing is
+   trained, so nothing of the Trainer's set-up is needed or printed) runs :class:`~thor2exp.eval.module.EvalModule`,
+   which fills the per-set softmax batch by batch; the decision of every method runs once over all objects;
 6. ``predictions.csv``, ``metrics.json``, ``figures/`` and ``eval_summary.json`` are written; the per-condition
    table is printed.
 """
@@ -27,7 +28,7 @@ from ..errors import ConfigError, require_keys
 from ..runinfo import atomic_write_text, write_run_info
 from .evaluate import EvalParams
 from .library import LibraryPredictor, check_library_keys, descriptor_key_of, resolve_library_dir
-from .module import EvalModule, objects_from_records
+from .module import EvalModule, objects_from_records, predict
 from .outputs import format_table, write_outputs
 from .rules import resolve_rules
 
@@ -111,15 +112,8 @@ def run_eval(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     module = EvalModule(predictor, objects, params, possible, predictor.max_layers,
                         extra_excluded=summ["excluded_by_reason"], rule_info=rule_info, external=external)
 
-    import lightning as L
-
-    trainer = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
-                        enable_progress_bar=bool(c.get("progress", False)), enable_model_summary=False)
     t1 = time.perf_counter()
-    trainer.predict(module, dataloaders=dm.predict_dataloader(), return_predictions=False)
-    res = module.result
-    if trainer.interrupted or res is None:
-        raise KeyboardInterrupt("thor2-eval was interrupted before the decision; nothing was written")
+    res = predict(module, dm.predict_dataloader(), progress=bool(c.get("progress", False)))  # no Trainer: no training
     res.metrics["keys"] = keys
     res.metrics["library"] = str(lib.root)
     res.metrics["cache"] = eval_where

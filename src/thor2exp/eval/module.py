@@ -3,12 +3,13 @@
 Each batch (``index``, ``tops``, ``tops2`` = X_Lmax rows) fills the per-set softmax of its objects
 (:func:`thor2exp.eval.evaluate.predict_batch`); at the end of the epoch the decision runs once over every object
 (:func:`finish_evaluation`) and the result is :attr:`EvalModule.result`. ``trainer.test`` also logs
-``test/acc/<method>`` (the All accuracy).
+``test/acc/<method>`` (the All accuracy). :func:`predict` runs the same hooks without a Trainer (``thor2-eval``
+trains nothing, so it has no use for the Trainer's device set-up and its console lines).
 """
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 import lightning as L
 import numpy as np
@@ -18,7 +19,7 @@ from .decision import Predictor
 from .evaluate import (EvalParams, EvalPlan, EvalResult, ExternalMethod, ObjectInfo, finish_evaluation,
                        plan_evaluation, predict_batch)
 
-__all__ = ["EvalModule", "objects_from_records", "FEATURE_KEYS"]
+__all__ = ["EvalModule", "objects_from_records", "predict", "FEATURE_KEYS"]
 
 #: family -> the EvalDataset batch key holding its X_Lmax
 FEATURE_KEYS = {"m1": "tops", "m2": "tops2"}
@@ -98,3 +99,20 @@ class EvalModule(L.LightningModule):
 
     def configure_optimizers(self):  # evaluation only
         return None
+
+
+def predict(module: EvalModule, batches: Iterable[Mapping[str, Any]], progress: bool = False) -> EvalResult:
+    """What ``trainer.predict(module, batches)`` does for an :class:`EvalModule`, on the CPU without a Trainer:
+    the predict hooks in order under ``torch.inference_mode``; returns :attr:`EvalModule.result`. An interruption
+    (Ctrl-C, :class:`~thor2exp.interrupt.Interrupted`) propagates before anything is decided."""
+    import torch
+    from tqdm.auto import tqdm
+
+    module.eval()
+    with torch.inference_mode():
+        module.on_predict_epoch_start()
+        for i, batch in enumerate(tqdm(batches, desc="decide", unit="batch", disable=not progress)):
+            module.predict_step(batch, i)
+        module.on_predict_epoch_end()
+    assert module.result is not None
+    return module.result

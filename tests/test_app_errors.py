@@ -1,0 +1,134 @@
+"""What every console script does with errors Hydra raises before the app runs (an unknown config group option, a
+misspelt key, an override that does not parse, another app's experiment): one line, exit status 2, no traceback.
+And each app's log file is named after it (``hydra.job.name``), as the README says."""
+
+from __future__ import annotations
+
+import ast
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from thor2exp import cli
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def console_scripts() -> dict[str, str]:
+    """script name -> function name in thor2exp.cli (pyproject.toml's [project.scripts])."""
+    text = (REPO / "pyproject.toml").read_text().split("[project.scripts]", 1)[1].split("\n[", 1)[0]
+    rows = [ln.split("=", 1) for ln in text.splitlines() if "=" in ln and not ln.lstrip().startswith("#")]
+    return {k.strip(): v.strip().strip('"').split(":")[1] for k, v in rows}
+
+
+def hydra_apps() -> dict[str, str]:
+    """script name -> its Hydra config name, read from the decorators in cli.py."""
+    out = {}
+    for node in ast.parse((REPO / "src" / "thor2exp" / "cli.py").read_text()).body:
+        if not isinstance(node, ast.FunctionDef):
+            continue
+        app = cfg = None
+        for d in node.decorator_list:
+            if isinstance(d, ast.Call) and getattr(d.func, "id", None) == "hydra_app":
+                app = d.args[0].value
+            if isinstance(d, ast.Call) and getattr(d.func, "attr", None) == "main":
+                cfg = next(k.value.value for k in d.keywords if k.arg == "config_name")
+        if cfg is not None:
+            assert app is not None, f"cli.{node.name}: a @hydra.main entry point without @hydra_app"
+            out[app] = cfg
+    return out
+
+
+def test_every_hydra_console_script_is_wrapped():
+    scripts, apps = console_scripts(), hydra_apps()
+    assert set(apps) == set(scripts) - {"thor2-aggregate", "thor2-cache"}  # those two are argparse apps
+    for name in apps:
+        assert getattr(getattr(cli, scripts[name]), "app_name", None) == name
+
+
+@pytest.mark.parametrize("app", sorted(hydra_apps()))
+def test_each_apps_log_file_is_named_after_it(app):
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose(hydra_apps()[app], return_hydra_config=True)
+    assert cfg.hydra.job.name == app  # <run folder>/<app>.log, not Hydra's default cli.log
+
+
+def _popen(app: str, args: list[str], tmp_path: Path) -> subprocess.Popen:
+    script = BIN / app
+    cmd = [str(script)] if script.is_file() else [sys.executable, "-c", f"import sys; sys.argv[0] = {app!r}; "
+                                                   f"from thor2exp.cli import {console_scripts()[app]} as f; f()"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", THOR2EXP_OUTPUTS=str(tmp_path / "outputs"),
+               PYTHONPATH=os.pathsep.join([str(REPO / "src"), os.environ.get("PYTHONPATH", "")]))
+    for k in ("THOR2EXP_VERBOSE", "HYDRA_FULL_ERROR"):
+        env.pop(k, None)
+    return subprocess.Popen([*cmd, *args], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+RUN_CASES = {
+    "unknown experiment": (["experiment=nope"], "thor2-run: config error: experiment=nope: no such option; choose "
+                                                "one of demo, ocid_table1, smoke, uwis_table2 (conf/experiment/)"),
+    "misspelt key": (["experimnt=smoke"], "thor2-run: config error: experimnt: no such key in the config "
+                                          "(misspelt? a new key is added with +experimnt=smoke)"),
+    "bad override": (["seed=[1"], "thor2-run: config error: cannot parse the override seed=[1: no viable "
+                                  "alternative at input '[1' (syntax: "
+                                  "https://hydra.cc/docs/1.2/advanced/override_grammar/basic)"),
+    "vit experiment": (["experiment=vit_demo"], "thor2-run: config error: experiment=vit_demo is a thor2-vit "
+                                                "experiment: run `thor2-vit experiment=vit_demo`; thor2-run's "
+                                                "experiments are demo, ocid_table1, smoke, uwis_table2 "
+                                                "(conf/experiment/)"),
+    "vit experiment in a sweep": (["-m", "experiment=smoke,vit_synthetic"], "thor2-run: config error: "
+                                  "experiment=vit_synthetic is a thor2-vit experiment"),
+    "unknown launcher": (["hydra/launcher=nope"], "thor2-run: config error: hydra/launcher=nope: no such option; "
+                                                  "choose one of basic, joblib, submitit_local, submitit_slurm"),
+}
+
+
+def test_hydra_errors_exit_2_with_one_line_in_every_app(tmp_path):
+    """Subprocesses, all started at once: thor2-run's cases, a misspelt key in every Hydra app, and thor2-vit given
+    a thor2-run experiment."""
+    procs = {f"thor2-run: {k}": (_popen("thor2-run", args, tmp_path), want) for k, (args, want) in RUN_CASES.items()}
+    for app in sorted(hydra_apps()):
+        procs[f"{app}: misspelt key"] = (_popen(app, ["nosuchkey=1"], tmp_path),
+                                         f"{app}: config error: nosuchkey: no such key in the config (misspelt? a new "
+                                         f"key is added with +nosuchkey=1)")
+    procs["thor2-vit: run experiment"] = (_popen("thor2-vit", ["experiment=smoke"], tmp_path),
+                                          "thor2-vit: config error: experiment=smoke is a thor2-run experiment: run "
+                                          "`thor2-run experiment=smoke`; thor2-vit's experiments are vit_demo, "
+                                          "vit_real100, vit_real20, vit_synthetic (conf/experiment/)")
+    for case, (p, want) in procs.items():
+        out, err = p.communicate(timeout=300)
+        lines = err.strip().splitlines()
+        assert p.returncode == 2, (case, p.returncode, err[-2000:])
+        assert len(lines) == 1 and lines[0].startswith(want), (case, err[-2000:])
+        assert "Traceback" not in err and not out.strip(), case
+    assert not (tmp_path / "outputs").exists()  # nothing ran: no run folder was made
+
+
+def test_a_users_hydra_full_error_keeps_hydras_own_report(tmp_path):
+    env_full = dict(HYDRA_FULL_ERROR="1")
+    script = BIN / "thor2-run"
+    cmd = [str(script)] if script.is_file() else [sys.executable, "-c", "from thor2exp.cli import run; run()"]
+    r = subprocess.run([*cmd, "experimnt=smoke"], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, **env_full, THOR2EXP_OUTPUTS=str(tmp_path / "o"),
+                                PYTHONPATH=os.pathsep.join([str(REPO / "src"), os.environ.get("PYTHONPATH", "")])))
+    assert r.returncode == 1 and "Traceback" in r.stderr and "ConfigCompositionException" in r.stderr
+
+
+def test_hydra_error_lines():
+    from hydra.errors import ConfigCompositionException, MissingConfigException, OverrideParseException
+
+    e = MissingConfigException("In 'run': Could not find 'experiment/x'", "experiment/x",
+                               ["demo", "smoke", "vit_demo"])
+    assert cli.hydra_error_line(e, "thor2-run") == "experiment=x: no such option; choose one of demo, smoke " \
+                                                   "(conf/experiment/)"
+    assert "vit_demo" in cli.hydra_error_line(e, "thor2-colornet")
+    e = OverrideParseException("a=[", "mismatched input\nSee https://...")
+    assert cli.hydra_error_line(e, "thor2-run").startswith("cannot parse the override a=[: mismatched input (syntax:")
+    e = ConfigCompositionException("Could not delete from config. 'nope' does not exist.")
+    assert cli.hydra_error_line(e, "thor2-run") == "Could not delete from config. 'nope' does not exist."
