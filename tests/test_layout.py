@@ -211,3 +211,32 @@ def test_ci_requires_the_shared_meshes():
     lines = [ln.strip() for ln in text.splitlines() if not ln.strip().startswith("#")]
     assert "export THOR2EXP_REQUIRE_SHARED=1" in lines
     assert lines.index("export THOR2EXP_REQUIRE_SHARED=1") < next(i for i, ln in enumerate(lines) if "test.sh" in ln)
+
+
+def test_ci_runs_the_slow_tests_and_the_default_suite_does_not(tmp_path):
+    """.ci/run calls the README's command with --all; scripts/test.sh maps --all (or THOR2EXP_TESTS=all) to both the
+    default and the slow tests and runs only the default ones otherwise (run here on a stand-in checkout)."""
+    lines = [ln.strip() for ln in (REPO / ".ci" / "run").read_text().splitlines() if not ln.strip().startswith("#")]
+    assert "bash scripts/test.sh --all" in lines
+    (tmp_path / "scripts").mkdir()
+    (tmp_path / "scripts" / "test.sh").write_text((REPO / "scripts" / "test.sh").read_text())
+    (tmp_path / "scripts" / "setup.sh").write_text("echo '[setup] stand-in'\n")
+    (tmp_path / ".venv" / "bin").mkdir(parents=True)
+    py = tmp_path / ".venv" / "bin" / "python"
+    py.write_text(f'#!/bin/sh\nexec "{sys.executable}" "$@"\n')
+    py.chmod(0o755)
+    (tmp_path / "pytest.ini").write_text("[pytest]\naddopts = -m 'not slow' -p no:cacheprovider\n"
+                                         "markers =\n    slow: slow\n")
+    (tmp_path / "test_two.py").write_text("import pytest\n\ndef test_fast():\n    pass\n\n"
+                                          "@pytest.mark.slow\ndef test_slow():\n    pass\n")
+    env = {k: v for k, v in os.environ.items() if k != "THOR2EXP_TESTS"}
+
+    def run(*args: str, **extra: str) -> str:
+        r = subprocess.run(["bash", str(tmp_path / "scripts" / "test.sh"), *args], env={**env, **extra},
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr
+        return r.stdout
+
+    assert "1 passed, 1 deselected" in run()
+    assert "2 passed" in run("--all") and "deselected" not in run("--all")
+    assert "2 passed" in run(THOR2EXP_TESTS="all")
