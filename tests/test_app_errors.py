@@ -1,6 +1,7 @@
 """What every console script does with errors Hydra raises before the app runs (an unknown config group option, a
 misspelt key, an override that does not parse, another app's experiment): one line, exit status 2, no traceback.
-And each app's log file is named after it (``hydra.job.name``), as the README says."""
+Each app's log file is named after it (``hydra.job.name``), as the README says; a joblib sweep prints no Hydra
+deprecation boilerplate."""
 
 from __future__ import annotations
 
@@ -71,8 +72,9 @@ def _popen(app: str, args: list[str], tmp_path: Path) -> subprocess.Popen:
 
 
 RUN_CASES = {
-    "unknown experiment": (["experiment=nope"], "thor2-run: config error: experiment=nope: no such option; choose "
-                                                "one of demo, ocid_table1, smoke, uwis_table2 (conf/experiment/)"),
+    "unknown experiment": (["experiment=nope"], "thor2-run: config error: experiment=nope: no such option (no "
+                                                "conf/experiment/nope.yaml); choose one of demo, ocid_table1, smoke, "
+                                                "uwis_table2"),
     "misspelt key": (["experimnt=smoke"], "thor2-run: config error: experimnt: no such key in the config "
                                           "(misspelt? a new key is added with +experimnt=smoke)"),
     "bad override": (["seed=[1"], "thor2-run: config error: cannot parse the override seed=[1: no viable "
@@ -84,8 +86,9 @@ RUN_CASES = {
                                                 "(conf/experiment/)"),
     "vit experiment in a sweep": (["-m", "experiment=smoke,vit_synthetic"], "thor2-run: config error: "
                                   "experiment=vit_synthetic is a thor2-vit experiment"),
-    "unknown launcher": (["hydra/launcher=nope"], "thor2-run: config error: hydra/launcher=nope: no such option; "
-                                                  "choose one of basic, joblib, submitit_local, submitit_slurm"),
+    "unknown launcher": (["hydra/launcher=nope"], "thor2-run: config error: hydra/launcher=nope: no such option (no "
+                                                  "conf/hydra/launcher/nope.yaml); choose one of basic, joblib, "
+                                                  "submitit_local, submitit_slurm"),
 }
 
 
@@ -125,10 +128,25 @@ def test_hydra_error_lines():
 
     e = MissingConfigException("In 'run': Could not find 'experiment/x'", "experiment/x",
                                ["demo", "smoke", "vit_demo"])
-    assert cli.hydra_error_line(e, "thor2-run") == "experiment=x: no such option; choose one of demo, smoke " \
-                                                   "(conf/experiment/)"
+    assert cli.hydra_error_line(e, "thor2-run") == "experiment=x: no such option (no conf/experiment/x.yaml); " \
+                                                   "choose one of demo, smoke"
     assert "vit_demo" in cli.hydra_error_line(e, "thor2-colornet")
     e = OverrideParseException("a=[", "mismatched input\nSee https://...")
     assert cli.hydra_error_line(e, "thor2-run").startswith("cannot parse the override a=[: mismatched input (syntax:")
     e = ConfigCompositionException("Could not delete from config. 'nope' does not exist.")
     assert cli.hydra_error_line(e, "thor2-run") == "Could not delete from config. 'nope' does not exist."
+
+
+def test_a_joblib_sweep_prints_no_configstore_warning(tmp_path):
+    """Our conf/hydra/launcher/joblib.yaml replaces the plugin's config of that name; Hydra's schema-matching
+    deprecation warning (5 copies: 3 in the main process, one per worker) is filtered where the apps start."""
+    from fabricate import make_synthetic_library
+
+    views = tmp_path / "views"
+    make_synthetic_library(views, azimuths=(0, 180), polars=(90,), size=(60, 45))
+    p = _popen("thor2-prepare", ["-m", "hydra/launcher=joblib", f"dataset.root={views}", f"cache_dir={tmp_path / 'c'}",
+                                 "~colornet", "progress=false", "verify=checksum,full"], tmp_path)
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err[-3000:]
+    assert out.count("thor2-prepare summary") == 2 and "Joblib.Parallel" in err + out
+    assert "ConfigStore schema" not in err + out and "automatic_schema_matching" not in err + out, err[-3000:]

@@ -237,7 +237,7 @@ def hydra_error_line(e: BaseException, app: str) -> str:
         group, _, option = e.missing_cfg_file.rpartition("/")
         options = [o for o in e.options if group != "experiment" or app not in APP_EXPERIMENTS
                    or APP_EXPERIMENTS[app](o)]
-        return f"{group}={option}: no such option; choose one of {', '.join(options)} (conf/{group}/)"
+        return f"{group}={option}: no such option (no conf/{group}/{option}.yaml); choose one of {', '.join(options)}"
     lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
     lines = [ln for ln in lines if not ln.startswith(("Config search path", "provider=", "Set the environment"))]
     text = " ".join(lines)
