@@ -390,3 +390,21 @@ def test_a_streamed_predictions_file_keeps_whole_lines(tmp_path):
         with pytest.raises(DiskFullError) as ei:
             append_line(Full(out), b'{"frame_id": "b"}\n', path)
     assert ei.value.path == str(path) and path.read_bytes() == b'{"frame_id": "a"}\n'
+
+
+def test_a_full_ram_folder_sends_the_frame_pickled_instead(tmp_path, small_disk):
+    """The describer ships frames to its workers through a RAM file; a full /dev/shm must not fail the run."""
+    from thor2exp import describer
+    from thor2exp.camera import Intrinsics
+    from thor2exp.data.frames import Frame
+
+    shm = small_disk(16, "shm")
+    frame = Frame(rgb=np.zeros((120, 160, 3), np.uint8), depth_m=np.ones((120, 160), np.float32),
+                  labels=np.zeros((120, 160), np.int32), intrinsics=Intrinsics.from_hfov(160, 120, 60.0),
+                  instances={}, frame_id="a/0")
+    shipped = describer._ship_frame(frame, str(shm))  # 57,600 + 76,800 + 76,800 bytes > 16 KiB
+    assert shipped is frame and os.listdir(shm) == []
+    (tmp_path / "roomy").mkdir()
+    roomy = describer._ship_frame(frame, str(tmp_path / "roomy"))  # the normal path, for contrast
+    assert roomy is not frame and len(os.listdir(tmp_path / "roomy")) == 1
+    np.testing.assert_array_equal(describer._receive_frame(roomy).depth_m, frame.depth_m)

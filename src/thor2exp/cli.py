@@ -33,7 +33,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from .config import config_dir, config_search_path
-from .errors import ConfigError, DiskFullError, Thor2Error, is_disk_full
+from .errors import CacheError, ConfigError, DatasetError, DiskFullError, Thor2Error, is_disk_full
 from .interrupt import Interrupted, handle_signals
 
 #: ``THOR2EXP_VERBOSE=1``: print the traceback of a typed error, not only its message.
@@ -170,8 +170,9 @@ def run_app(name: str, run: Callable[[Any, Path], Any], cfg: DictConfig, kept_ke
             raise
         if is_disk_full(e):
             e = _as_disk_full(e, cfg, run_dir)
-        kind = {"ConfigError": "config error", "DatasetError": "input error", "CacheError": "cache error",
-                "DiskFullError": ""}.get(type(e).__name__, "error")
+        kind = next((k for cls, k in ((DiskFullError, ""), (ConfigError, "config error"),
+                                       (DatasetError, "input error"), (CacheError, "cache error"))
+                     if isinstance(e, cls)), "error")  # subclasses too (a reader's FrameDecodeError: input error)
         _to_log_file(logging.ERROR, f"{kind or 'error'}: {e}", e)
         sys.stdout.flush()
         if _verbose():
