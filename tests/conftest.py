@@ -74,3 +74,11 @@ def _hermetic_env(monkeypatch, tmp_path):
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("THOR2EXP_OUTPUTS", str(tmp_path / "outputs"))
     yield
+
+
+@pytest.fixture(scope="session")
+def small_colornet(tmp_path_factory):
+    """The small (8^3) test colour network, built once per test session (thor2exp.testing.color.small_network)."""
+    from thor2exp.testing.color import small_network
+
+    return small_network(tmp_path_factory.mktemp("small_colornet"))

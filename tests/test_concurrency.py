@@ -150,15 +150,9 @@ def _reader_on_request(path: str, conn) -> None:
             conn.send(f"{type(e).__name__}: {e}")
 
 
-def _small_net() -> ColorNetwork:
-    from thor2exp.testing.color import small_network
-
-    return small_network()
-
-
-@pytest.fixture(scope="module")
-def net() -> ColorNetwork:
-    return _small_net()
+@pytest.fixture
+def net(small_colornet) -> ColorNetwork:
+    return small_colornet
 
 
 def test_a_reader_in_another_process_finds_a_network_at_every_step_of_a_save(net, tmp_path, monkeypatch):
@@ -191,7 +185,7 @@ def test_a_reader_in_another_process_finds_a_network_at_every_step_of_a_save(net
 
 
 def _save_many(path: str, n: int) -> None:
-    net = _small_net()
+    net = ColorNetwork.load(path)
     for _ in range(n):
         net.save(path)
 

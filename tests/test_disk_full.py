@@ -29,7 +29,6 @@ from thor2exp.cache.units import write_unit
 from thor2exp.color.network import ColorNetwork
 from thor2exp.errors import DiskFullError, disk_full_as_error, is_disk_full
 from thor2exp.runinfo import atomic_write_bytes, atomic_write_text
-from thor2exp.testing.color import small_network
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -115,9 +114,9 @@ def test_a_cache_unit_names_the_unit_and_leaves_no_temporary_folder(tmp_path, mo
     assert sorted(os.listdir(tmp_path / "units")) == []  # neither the unit nor its .tmp-u007.* folder
 
 
-@pytest.fixture(scope="module")
-def net(tmp_path_factory) -> ColorNetwork:
-    return small_network(tmp_path_factory.mktemp("df_net"))
+@pytest.fixture
+def net(small_colornet) -> ColorNetwork:
+    return small_colornet
 
 
 def test_a_colour_network_save_keeps_the_old_network_and_leaves_no_temporary_folder(net, tmp_path, monkeypatch):
