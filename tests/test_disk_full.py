@@ -407,3 +407,19 @@ def test_a_full_ram_folder_sends_the_frame_pickled_instead(tmp_path, small_disk)
     roomy = describer._ship_frame(frame, str(tmp_path / "roomy"))  # the normal path, for contrast
     assert roomy is not frame and len(os.listdir(tmp_path / "roomy")) == 1
     np.testing.assert_array_equal(describer._receive_frame(roomy).depth_m, frame.depth_m)
+
+
+def test_thor2_aggregate_names_its_out_folder(tmp_path, monkeypatch, capsys):
+    from thor2exp import aggregate
+
+    monkeypatch.setattr(aggregate, "collect", lambda d: [])
+    monkeypatch.setattr(aggregate, "build_table", lambda runs: None)
+
+    def full(table, out, plot=True):
+        with disk_full_as_error(Path(out) / "table.png"):
+            raise SHORT
+
+    monkeypatch.setattr(aggregate, "write_table", full)
+    assert aggregate.main([str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip() == (f"thor2-aggregate: disk full while writing {tmp_path / 'table.png'}: "
+                                               f"free space or point --out elsewhere")
