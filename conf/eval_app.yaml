@@ -52,3 +52,7 @@ vit_batch_size: 32         # crops per ViT forward pass
 views_root: null           # the synthetic view library the library was trained on: its validation rows fit the
                            # calibrated / percentile fusion rules (null: the dataset.root of library='s thor2-train run)
 ablation: thor2            # set by the ablation config (recorded in run_info.json)
+
+hydra:
+  job:
+    name: thor2-eval       # the run's log file: <run folder>/thor2-eval.log
