@@ -47,7 +47,7 @@ def hydra_apps() -> dict[str, str]:
 
 def test_every_hydra_console_script_is_wrapped():
     scripts, apps = console_scripts(), hydra_apps()
-    assert set(apps) == set(scripts) - {"thor2-aggregate", "thor2-cache"}  # those two are argparse apps
+    assert set(apps) == set(scripts) - {"thor2-aggregate", "thor2-cache", "thor2-fusion-study"}  # argparse apps
     for name in apps:
         assert getattr(getattr(cli, scripts[name]), "app_name", None) == name
 
@@ -73,8 +73,8 @@ def _popen(app: str, args: list[str], tmp_path: Path) -> subprocess.Popen:
 
 RUN_CASES = {
     "unknown experiment": (["experiment=nope"], "thor2-run: config error: experiment=nope: no such option (no "
-                                                "conf/experiment/nope.yaml); choose one of demo, ocid_table1, smoke, "
-                                                "uwis_table2"),
+                                                "conf/experiment/nope.yaml); choose one of custom, demo, demo_quick, "
+                                                "ocid_table1, smoke, uwis_table2"),
     "misspelt key": (["experimnt=smoke"], "thor2-run: config error: experimnt: no such key in the config "
                                           "(misspelt? a new key is added with +experimnt=smoke)"),
     "bad override": (["seed=[1"], "thor2-run: config error: cannot parse the override seed=[1: no viable "
@@ -82,7 +82,7 @@ RUN_CASES = {
                                   "https://hydra.cc/docs/1.2/advanced/override_grammar/basic)"),
     "vit experiment": (["experiment=vit_demo"], "thor2-run: config error: experiment=vit_demo is a thor2-vit "
                                                 "experiment: run `thor2-vit experiment=vit_demo`; thor2-run's "
-                                                "experiments are demo, ocid_table1, smoke, uwis_table2 "
+                                                "experiments are custom, demo, demo_quick, ocid_table1, smoke, uwis_table2 "
                                                 "(conf/experiment/)"),
     "vit experiment in a sweep": (["-m", "experiment=smoke,vit_synthetic"], "thor2-run: config error: "
                                   "experiment=vit_synthetic is a thor2-vit experiment"),

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..hashing import stable_hash
-from ..runinfo import atomic_write_text
+from ..runinfo import atomic_write_bytes, atomic_write_text
 from .fusion import LOG_P_FLOOR, T_MAX, T_MIN, FusionFit, fit_temperature, log_probs
 
 __all__ = ["FIT_STAGE", "FIT_VERSION", "resolve_views_root", "weights_checksum", "validation_sets", "library_fit"]
@@ -140,11 +140,15 @@ def _save(folder: Path, key: str, fit: FusionFit) -> None:
     tmp.mkdir()
     buf = io.BytesIO()
     np.savez(buf, **{f: np.asarray(c, np.float32) for f, c in fit.confidences.items()})
-    (tmp / "confidences.npz").write_bytes(buf.getvalue())
     info = {k: v for k, v in fit.info.items() if k not in ("cache", "reused")}
-    atomic_write_text(tmp / "fit.json", json.dumps({"key": key, "version": FIT_VERSION,
-                                                    "temperature": dict(fit.temperature), "info": info},
-                                                   indent=2, sort_keys=True))
+    try:
+        atomic_write_bytes(tmp / "confidences.npz", buf.getvalue())
+        atomic_write_text(tmp / "fit.json", json.dumps({"key": key, "version": FIT_VERSION,
+                                                        "temperature": dict(fit.temperature), "info": info},
+                                                       indent=2, sort_keys=True))
+    except BaseException:  # a full disk (named by the writers) or a signal: no half-written entry is left
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     if folder.exists():  # an unreadable or stale entry under this key (_load refused it): replace it
         shutil.rmtree(folder, ignore_errors=True)
     try:
