@@ -88,6 +88,22 @@ def test_training_writes_model_skips_on_rerun_and_is_deterministic(data, tmp_pat
     assert meta["class_names"] == ["red_box", "blue_slab"] and meta["epochs"] == 2
     with pytest.raises(ConfigError, match="other settings"):
         run_vit(_cfg(data, tmp_path, over + ["train.lr=0.01"]), tmp_path / "r4")
+    # integrity: the weights' SHA-256 is in model.json and checked; both files get the same mode
+    import hashlib
+
+    from thor2exp.errors import DatasetError
+
+    w, mj = out / "model.safetensors", out / "model.json"
+    assert meta["sha256"] == {"model.safetensors": hashlib.sha256(w.read_bytes()).hexdigest()}
+    assert w.stat().st_mode & 0o777 == mj.stat().st_mode & 0o777
+    blob = bytearray(w.read_bytes())
+    blob[-3] ^= 0x01
+    w.write_bytes(bytes(blob))
+    with pytest.raises(DatasetError, match=r"model.safetensors: SHA-256 differs"):
+        load_vit(out)
+    mj.write_text('"a string"')
+    with pytest.raises(DatasetError, match=r"model.json: a JSON str, not the object"):
+        load_vit(out)
 
 
 def test_bad_keys_fail_naming_themselves(data, tmp_path):
@@ -130,8 +146,12 @@ def test_sigint_keeps_the_epoch_checkpoint_and_a_rerun_resumes(data, tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
-    assert p.returncode != 0, out[-2000:]
+    line = [ln for ln in out.splitlines() if ln.startswith("thor2-vit:")]
+    assert p.returncode == 130 and len(line) == 1 and "stopped by SIGINT" in line[0], out[-2000:]
+    assert f"checkpoint {ckpt} (after epoch" in line[0] and "Traceback" not in out
+    assert not any(b in out for b in ("GPU available", "TPU available", "litlogger", "LeafSpec", "Epoch ")), out[-2000:]
     assert ckpt.is_file() and not (ckpt.parent.parent / "model.json").is_file()
+    assert not [f for f in ckpt.parent.iterdir() if "tmp" in f.name]
     s = run_vit(_cfg(data, tmp_path, over), tmp_path / "rerun")
     assert s["trained"] and s["resumed"] and (ckpt.parent.parent / "model.json").is_file() and not ckpt.exists()
 

@@ -100,8 +100,9 @@ def run_app(name: str, run: Callable[[Any, Path], Any], cfg: DictConfig, kept_ke
 
         signum = e.signum if isinstance(e, Interrupted) else signal.SIGINT
         code = e.exit_code if isinstance(e, Interrupted) else 130
+        kept = getattr(e, "kept", None) or _kept(cfg, kept_keys)  # the app's own account, when it gives one
         line = (f"{name}: stopped by {signal.Signals(signum).name} after {time.perf_counter() - t0:.1f} s; "
-                f"finished work is kept ({_kept(cfg, kept_keys)}; run folder {run_dir}); "
+                f"finished work is kept ({kept}; run folder {run_dir}); "
                 f"to resume, run the same command again: {shlex.join([name, *sys.argv[1:]])}")
         _to_log_file(logging.WARNING, line)
         sys.stdout.flush()
@@ -192,7 +193,7 @@ def train(cfg: DictConfig) -> None:
     """Train the M1 / M2 view-set model libraries (thor2-train)."""
     from thor2exp.models.app import run_train
 
-    run_train(cfg, _run_dir())
+    run_app("thor2-train", run_train, cfg, ("library_dir",))
 
 
 @hydra.main(config_path=CONF_PATH, config_name="eval_app", version_base="1.3")

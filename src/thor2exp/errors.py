@@ -12,6 +12,8 @@ Three families:
 
 from __future__ import annotations
 
+import errno
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
@@ -47,6 +49,35 @@ class DatasetError(Thor2Error):
 
 class CacheError(Thor2Error):
     """A cache entry cannot be written or read (corrupt entries are recomputed, not raised)."""
+
+
+#: ``errno`` values that mean "no room left": no space on the device, the user's disk quota is exceeded.
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+#: How a short write reports itself without an errno (numpy / CPython: "114688 requested and 79840 written").
+_SHORT_WRITE = re.compile(r"\d+ requested and \d+ written")
+
+
+def is_disk_full(exc: BaseException | None) -> bool:
+    """Whether ``exc`` (or an exception it was raised from, e.g. torch's ``RuntimeError`` around a failed write)
+    is an out-of-space error: ENOSPC / EDQUOT, or a short write."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, OSError) and (exc.errno in DISK_FULL_ERRNOS or _SHORT_WRITE.search(str(exc))):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
+
+
+class DiskFullError(Thor2Error):
+    """A write failed because the disk (or the user's quota) is full. The message names the file and the config
+    key that chooses where such files go; whatever the failed write had staged is removed."""
+
+    def __init__(self, path: Any, key: str):
+        self.path, self.key = str(path), str(key)
+        super().__init__(f"disk full while writing {self.path}: free space or point {self.key} elsewhere")
+
+    def __reduce__(self):  # so the error survives a trip back from a worker process
+        return (type(self), (self.path, self.key))
 
 
 class ObjectSkip(Thor2Error):

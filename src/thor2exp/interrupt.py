@@ -8,6 +8,8 @@ a rerun resumes. What this module adds is the stop itself:
   :class:`Interrupted` exception in the main process, after terminating every worker process it started
   (``multiprocessing.active_children``). The exception unwinds the pools' own ``finally`` blocks, which join the
   (now dead) workers. Without it a SIGTERM kills only the main process and the workers run on as orphans.
+* :func:`die_with_parent` (called first thing in a worker) makes a worker stop when its parent dies, however
+  it died (SIGKILL included): Linux' ``PR_SET_PDEATHSIG`` plus a thread that polls ``os.getppid()``.
 * A Ctrl-C in a terminal signals the whole process group; the workers started inside :func:`handle_signals`
   inherit SIGINT blocked, so the main process, not each worker, decides what happens (no worker tracebacks).
   :func:`ignore_interrupts_in_worker` does the same for a pool started elsewhere (call it in its initializer).
@@ -22,7 +24,8 @@ import signal
 import threading
 from typing import Iterator
 
-__all__ = ["Interrupted", "EXIT_CODES", "handle_signals", "ignore_interrupts_in_worker", "stop_workers"]
+__all__ = ["Interrupted", "EXIT_CODES", "handle_signals", "ignore_interrupts_in_worker", "stop_workers",
+           "die_with_parent"]
 
 #: Conventional exit status of a run stopped by a signal: 128 + the signal number.
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -32,9 +35,14 @@ class Interrupted(BaseException):
     """The run was stopped by SIGINT / SIGTERM. A ``BaseException`` (like ``KeyboardInterrupt``), so code that
     catches ``Exception`` to count or report failures does not swallow it."""
 
-    def __init__(self, signum: int):
+    def __init__(self, signum: int, kept: str | None = None):
         self.signum = int(signum)
+        #: What the app kept and how it resumes, in its own words (the app runner prints it when set).
+        self.kept = kept
         super().__init__(signal.Signals(self.signum).name)
+
+    def __reduce__(self):  # so it survives a trip back from a worker process
+        return (type(self), (self.signum, self.kept))
 
     @property
     def exit_code(self) -> int:
@@ -115,3 +123,36 @@ def handle_signals() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+#: ``prctl`` option: the signal the kernel sends this process when the thread that started it exits (Linux).
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent_pid: int, signum: int = signal.SIGTERM, poll_s: float = 0.5,
+                    grace_s: float = 10.0) -> None:
+    """Make the calling (worker) process stop when the process ``parent_pid`` that started it goes away.
+
+    On Linux the kernel sends ``signum`` at the parent's death (``prctl(PR_SET_PDEATHSIG)`` through ctypes);
+    everywhere a daemon thread polls ``os.getppid()`` every ``poll_s`` s and, once the worker has been
+    re-parented, sends ``signum`` to the worker itself, so the worker's own handler unwinds as for a normal stop
+    (temporary files removed, the last checkpoint kept). A worker still alive ``grace_s`` s later is ended with
+    ``os._exit(128 + signum)``. A parent that died before this call is noticed at once."""
+    import ctypes
+    import ctypes.util
+    import sys
+    import time
+
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signum), 0, 0, 0)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os.kill(os.getpid(), signum)
+        time.sleep(grace_s)
+        os._exit(128 + int(signum))
+
+    threading.Thread(target=watch, name="thor2exp-parent-watch", daemon=True).start()

@@ -45,7 +45,8 @@ def git_commit(repo: Path | None = None) -> dict[str, Any]:
 def atomic_write_bytes(path: Path, data: bytes, unchanged_ok: bool = False) -> bool:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace`` (no torn files on a crash).
 
-    The file gets mode 0644 (readable by all, like a plain ``open``), not ``mkstemp``'s private 0600. With
+    The file gets the mode a plain ``open`` gives (0666 minus the umask: 0644 typically), not ``mkstemp``'s
+    private 0600. With
     ``unchanged_ok`` an existing file with identical bytes is left alone (its mtime too, which keeps input
     manifests and cache keys stable). Returns whether the file was written.
     """
@@ -62,15 +63,29 @@ def atomic_write_bytes(path: Path, data: bytes, unchanged_ok: bool = False) -> b
     return True
 
 
+def current_umask() -> int:
+    """The process's umask, read without changing it where Linux shows it (``/proc/self/status``)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # elsewhere: set and restore (briefly process-wide)
+    os.umask(mask)
+    return mask
+
+
 def write_temp_beside(path: Path, data: bytes) -> Path:
-    """Write ``data`` to a new hidden temporary file in ``path``'s folder (mode 0644) and return its path; the
+    """Write ``data`` to a new hidden temporary file in ``path``'s folder (mode 0666 minus the umask) and return
+    its path; the
     caller ``os.replace``-s it onto ``path`` (several at once for all-or-nothing groups of files)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-        os.chmod(tmp, 0o644)
+        os.chmod(tmp, 0o666 & ~current_umask())
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -125,13 +125,16 @@ def _batch_identity(batch: Any) -> Any:
 
 
 def make_dataloader(dataset: Dataset, batch_size: int, *, shuffle: bool = False, seed: int = 0,
-                    num_workers: int = 0, drop_last: bool = False) -> DataLoader:
+                    num_workers: int = 0, drop_last: bool = False,
+                    generator_state: torch.Tensor | None = None) -> DataLoader:
     """The one dataloader factory.
 
     Batches are gathered in one call per batch (``dataset.__getitems__``), so a batch costs one fancy-index
     per memory-mapped unit file rather than one Python call per sample. ``shuffle`` draws a new permutation
     every epoch from a ``torch.Generator`` seeded with ``seed`` (identical across runs). The last partial
-    batch is kept unless ``drop_last`` (THOR keeps it).
+    batch is kept unless ``drop_last`` (THOR keeps it). ``generator_state`` (a ``torch.Generator.get_state()``)
+    continues a shuffle sequence where it stopped (a resumed training: the epochs after the resume draw the
+    permutations the uninterrupted run draws); the loader's generator is ``loader.batch_sampler.sampler.generator``.
     """
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ConfigError(f"batch_size={batch_size!r}: must be a positive integer (THOR 32)")
@@ -140,6 +143,8 @@ def make_dataloader(dataset: Dataset, batch_size: int, *, shuffle: bool = False,
     if shuffle:
         g = torch.Generator()
         g.manual_seed(int(seed))
+        if generator_state is not None:
+            g.set_state(generator_state)
         sampler = RandomSampler(dataset, generator=g)
     else:
         sampler = SequentialSampler(dataset)
@@ -250,6 +255,8 @@ class SyntheticLibraryDataModule(L.LightningDataModule):
         self.entry: CacheEntry | None = None
         self.train_set: DescriptorDataset | None = None
         self.val_set: DescriptorDataset | None = None
+        self._resume_shuffle: torch.Tensor | None = None
+        self._shuffle_generator: torch.Generator | None = None
 
     def stage(self) -> SyntheticDescriptorStage:
         """The cache stage (all views of the library: the three training sets share one entry)."""
@@ -286,11 +293,24 @@ class SyntheticLibraryDataModule(L.LightningDataModule):
         self.input_dim = self.train_set.dim
 
     def train_dataloader(self) -> DataLoader:
-        return make_dataloader(self.train_set, self.batch_size, shuffle=True, seed=self.shuffle_seed,
-                               num_workers=self.num_workers)
+        loader = make_dataloader(self.train_set, self.batch_size, shuffle=True, seed=self.shuffle_seed,
+                                 num_workers=self.num_workers, generator_state=self._resume_shuffle)
+        self._resume_shuffle = None
+        self._shuffle_generator = loader.batch_sampler.sampler.generator
+        return loader
 
     def val_dataloader(self) -> DataLoader:
         return make_dataloader(self.val_set, self.batch_size, num_workers=self.num_workers)
+
+    # A Lightning checkpoint records the shuffle generator of the last training loader (its state after the
+    # epochs drawn so far); a fit resumed from it makes its loader continue from that state. Every other fit
+    # starts from ``shuffle_seed`` (one DataModule serves several fits with group=false).
+    def state_dict(self) -> dict[str, Any]:
+        g = getattr(self, "_shuffle_generator", None)
+        return {} if g is None else {"shuffle_generator": g.get_state()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._resume_shuffle = state_dict.get("shuffle_generator")
 
     def summary(self) -> dict[str, Any]:
         """Counts of the assembled library: samples, missing (skipped) samples, per-class train/val counts."""

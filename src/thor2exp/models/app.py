@@ -5,37 +5,57 @@ with a composed config. For every (family, view set) of ``family`` × ``view_set
 
 1. :func:`thor2exp.models.data.library_data` prepares (or only loads, ``prepare=false``) the descriptor cache
    and sets up X_Lmax (L_max = the library's largest layer count, as the reference);
-2. the models l = 1..L_max (or ``layers``) whose folder ``<library_dir>/<family>/<view_set>/L<l>/`` is
-   complete are skipped (after checking that they were trained on this data: descriptor and colour-network
-   keys, seed); the rest train side by side in one pass over the data (``group=true``) or one at a time;
-3. every epoch a checkpoint goes to ``<library_dir>/<family>/<view_set>/_work/<run>/last.ckpt``; a rerun
-   after a crash or kill resumes from it; a finished run writes the model folders
-   (:mod:`thor2exp.models.library`) and deletes its checkpoint.
+2. the models l = 1..L_max (or ``layers``) whose folder ``<library_dir>/<family>/<view_set>/L<l>/`` holds a
+   model of the same recipe (:mod:`thor2exp.models.recipe`: data keys, seed, the whole resolved recipe) are
+   skipped; a folder of another recipe is a ConfigError naming the differing keys; the rest train side by side in
+   one pass over the data (``group=true``) or one at a time, in this process or in ``jobs`` spawned workers
+   (:mod:`thor2exp.models.workers`);
+3. every ``checkpoint_every_n_epochs`` epochs a checkpoint goes to
+   ``<library_dir>/<family>/<view_set>/_work/<run>/last.ckpt`` (:mod:`thor2exp.models.checkpoint`: atomic, in
+   place, locked per group); a rerun after a stop, crash or kill resumes from it and writes the weights an
+   uninterrupted run writes; a finished run writes the model folders (:mod:`thor2exp.models.library`, with the
+   weights' SHA-256) and deletes its checkpoint.
 
+``thor2exp.cli.train`` runs it through the shared app runner: SIGINT / SIGTERM -> 130 / 143 with one line naming
+the checkpoints that exist (:func:`_stop_report`), typed errors (a full disk included) -> one line, exit 2.
 Logs go to the run folder (``logger=csv`` the default, ``logger=wandb`` offline unless configured).
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
+import logging
 import os
 import shutil
+import signal
 import time
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from ..config import to_plain
-from ..errors import ConfigError, Thor2Error, require_keys
+from ..errors import ConfigError, DiskFullError, Thor2Error, is_disk_full, require_keys
+from ..interrupt import Interrupted
 from ..runinfo import atomic_write_text, git_commit, write_run_info
+from .checkpoint import AtomicCheckpointIO, checkpoint_epoch, epoch_checkpoint, group_lock, remove_stale_temps
+from .console import ModelsBar, epoch_progress, quiet_lightning
 from .data import FAMILIES, LibraryData, library_data, with_nonfinite_count
 from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model
 from .mlp import MLPParams
+from .recipe import RECIPE_CKPT_KEY, model_recipe, recipe_diff, recipe_key
 from .training import LibraryModule, TrainParams
+from .workers import WORKER_STATE, ProgressPump, child_environment, exit_interrupted, init_worker, thread_plan, \
+    worker_report
 
 __all__ = ["run_train", "TrainingInterrupted", "TRAINER_NAMES", "LOGGER_NAMES", "build_trainer_kwargs", "build_logger"]
 
+log = logging.getLogger(__name__)
+
+
 class TrainingInterrupted(Thor2Error):
-    """Training stopped before its last epoch (SIGINT / SIGTERM); the checkpoint is kept for a resume."""
+    """Training stopped before its last epoch without a signal of ours (Lightning's own stop, a worker that died);
+    the checkpoints are kept for a resume. A SIGINT / SIGTERM raises :class:`thor2exp.interrupt.Interrupted`."""
 
 
 _APP_KEYS = ("dataset", "descriptor", "colornet", "model", "train", "trainer", "logger", "hydra", "family",
@@ -105,27 +125,9 @@ def build_logger(logger: Mapping[str, Any] | None, save_dir: Path, run_name: str
                        tags=list(c.get("tags") or []) or None)
 
 
-class _EpochCheckpoint:
-    """Lightning callback: ``last.ckpt`` after every n-th epoch, written through a temporary file."""
-
-    def __new__(cls, path: Path, every: int):
-        import lightning as L
-
-        class EpochCheckpoint(L.Callback):
-            def on_train_epoch_end(self, trainer, pl_module):
-                if (trainer.current_epoch + 1) % every and trainer.current_epoch + 1 != trainer.max_epochs:
-                    return
-                tmp = path.with_name(path.name + ".tmp")
-                trainer.save_checkpoint(str(tmp), weights_only=False)  # optimizer + loops too: a rerun resumes
-                if trainer.is_global_zero:
-                    os.replace(tmp, path)
-                trainer.strategy.barrier("thor2exp-checkpoint")
-
-        return EpochCheckpoint()
-
-
-def _finished(folder: Path, data: LibraryData, seed: int) -> bool:
-    """Whether ``folder`` holds a finished model of this data and seed (raises when it holds another's)."""
+def _finished(folder: Path, data: LibraryData, seed: int, recipe: Mapping[str, Any]) -> bool:
+    """Whether ``folder`` holds a finished model of this recipe (:mod:`thor2exp.models.recipe`); raises a
+    ConfigError naming the differing keys when it holds another recipe's model (or one without a recipe)."""
     if not (folder / MODEL_JSON).is_file():
         return False
     info = read_model_json(folder)
@@ -133,7 +135,41 @@ def _finished(folder: Path, data: LibraryData, seed: int) -> bool:
     if int(info.get("seed", -1)) != int(seed):
         raise ConfigError(f"{folder}: trained with seed {info.get('seed')}, this run has seed={seed}; use another "
                           f"library_dir (the default one includes the seed) or delete the folder")
+    if not isinstance(info.get("recipe"), Mapping):
+        raise ConfigError(f"{folder}: written by an earlier thor2-train (model.json v{info.get('format_version')}, "
+                          f"no recipe fingerprint), so this run cannot tell whether it was trained with this recipe; "
+                          f"delete {folder} to retrain it, or use another library_dir")
+    if info.get("recipe_key") != recipe_key(recipe):
+        diff = recipe_diff(info["recipe"], recipe) or ["recipe_key differs"]
+        raise ConfigError(f"{folder} holds a model trained with another recipe (its value -> this run's: "
+                          f"{'; '.join(diff[:8])}"
+                          f"{f'; and {len(diff) - 8} more' if len(diff) > 8 else ''}); use another library_dir for "
+                          f"this recipe, or delete {folder} to retrain it")
     return True
+
+
+def _check_resume(ckpt: Path, hparams: Mapping[str, Any], recipe: Mapping[str, Any], work: Path) -> None:
+    """The checkpoint must come from a run of the same recipe (checkpoints of earlier versions: same hparams)."""
+    import torch
+
+    try:
+        saved = torch.load(str(ckpt), map_location="cpu", weights_only=True, mmap=True)
+    except Exception as e:  # a torn or foreign file
+        raise ConfigError(f"{ckpt}: unreadable checkpoint ({type(e).__name__}: {e}); delete {work} to start these "
+                          f"models afresh") from e
+    old = saved.get(RECIPE_CKPT_KEY)
+    if old is None:
+        hp = saved.get("hyper_parameters", {})
+        if {k: hp.get(k) for k in hparams} != json.loads(json.dumps(hparams)):
+            raise ConfigError(f"{ckpt}: the interrupted run had other settings than this one; delete {work} to "
+                              f"start these models afresh")
+        log.warning("%s was written by an earlier thor2-train: it resumes, but not bit for bit (no shuffle state)",
+                    ckpt)
+    elif recipe_key(old) != recipe_key(recipe):
+        diff = recipe_diff(old, recipe)
+        raise ConfigError(f"{ckpt}: the interrupted run had another recipe (its value -> this run's: "
+                          f"{'; '.join(diff[:8])}); rerun it with "
+                          f"its settings to finish it, or delete {work} to start these models afresh")
 
 
 def _run_name(layers: Sequence[int]) -> str:
@@ -141,8 +177,29 @@ def _run_name(layers: Sequence[int]) -> str:
         range(layers[0], layers[-1] + 1)) else "L" + "_".join(map(str, layers))
 
 
+def _train_group_safely(data: LibraryData, layers: list[int], c: Mapping[str, Any], run_dir: Path, lib_dir: Path,
+                        report: Callable[[int, int], None] | None) -> list[dict[str, Any]]:
+    """:func:`_train_group` holding the group's lock (rank 0), after removing dead writers' temporary files, with
+    Lightning's boilerplate silenced; removes the emptied ``_work`` folders afterwards."""
+    work = lib_dir / data.family / data.view_set / "_work" / _run_name(layers)
+    rank = int(os.environ.get("LOCAL_RANK", os.environ.get("RANK", "0")))
+    with contextlib.ExitStack() as stack:
+        if rank == 0:
+            stack.enter_context(group_lock(work, f"{data.family}/{data.view_set}/{_run_name(layers)}"))
+            remove_stale_temps(work)
+        stack.enter_context(quiet_lightning())
+        out = _train_group(data, layers, c, run_dir, lib_dir, report)
+    if rank == 0 and out:
+        for d in (work, work.parent):
+            try:
+                d.rmdir()  # only when empty (logs of other runs stay)
+            except OSError:
+                pass
+    return out
+
+
 def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run_dir: Path, lib_dir: Path,
-                 bar) -> list[dict[str, Any]]:
+                 report: Callable[[int, int], None] | None) -> list[dict[str, Any]]:
     import lightning as L
 
     family, view_set, seed = data.family, data.view_set, int(c["seed"])
@@ -154,31 +211,31 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
     hparams = dict(per_layer_dim=data.per_layer_dim, layer_counts=layers, n_classes=data.n_classes,
                    class_names=list(data.class_names), model=model_cfg.to_dict(), train=train_cfg.to_dict(),
                    seed=seed)
+    recipe = model_recipe(data, list(layers), c)
     resume = ckpt.is_file()
     if resume:
-        import torch
-
-        saved = torch.load(str(ckpt), map_location="cpu", weights_only=True).get("hyper_parameters", {})
-        if {k: saved.get(k) for k in hparams} != json.loads(json.dumps(hparams)):
-            raise ConfigError(f"{ckpt}: the interrupted run had other settings than this one; delete {work} to "
-                              f"start these models afresh")
+        _check_resume(ckpt, hparams, recipe, work)
     L.seed_everything(seed, workers=True, verbose=False)
     module = LibraryModule(**hparams)
+    data.datamodule.load_state_dict({})  # the loader's shuffle starts from the seed, unless the checkpoint restores it
     logger = build_logger(c.get("logger"), run_dir / "logs" / family / view_set, name)
+    callbacks = [epoch_checkpoint(ckpt, int(c.get("checkpoint_every_n_epochs", 1)), {RECIPE_CKPT_KEY: recipe})]
+    if report is not None:
+        callbacks.append(epoch_progress(report))
+    # one progress bar per stage (the models bar, thor2exp.models.console): none of Lightning's
     trainer = L.Trainer(max_epochs=train_cfg.epochs, logger=logger if logger is not None else False,
-                        callbacks=[_EpochCheckpoint(ckpt, int(c.get("checkpoint_every_n_epochs", 1)))],
-                        enable_checkpointing=False, num_sanity_val_steps=0, default_root_dir=str(work),
-                        enable_progress_bar=bool(c.get("progress", True)),
+                        callbacks=callbacks, enable_checkpointing=True, plugins=[AtomicCheckpointIO("library_dir")],
+                        num_sanity_val_steps=0, default_root_dir=str(work), enable_progress_bar=False,
                         **build_trainer_kwargs(c.get("trainer")))
     t0 = time.perf_counter()
     try:
         trainer.fit(module, datamodule=data.datamodule, ckpt_path=str(ckpt) if resume else None, weights_only=True)
     except (KeyboardInterrupt, SystemExit) as e:
-        # Lightning turns SIGINT into a graceful stop + exit(1) and SIGTERM into exit(0): never a success here
-        raise TrainingInterrupted(
-            f"training of {family}/{view_set}/{name} was interrupted ({type(e).__name__}); no model folder was "
-            f"written. Rerun the same command to resume from {ckpt}"
-            + ("" if ckpt.is_file() else " (no checkpoint yet: it restarts)")) from e
+        # Only where thor2exp.interrupt's handler is not installed (the app runner installs it: it raises
+        # Interrupted first): Lightning turns a SIGINT into exit(1) and a SIGTERM into exit(0). Never a success.
+        from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+        raise Interrupted(signal.SIGTERM if isinstance(e, SIGTERMException) else signal.SIGINT) from e
     if logger is not None and hasattr(logger, "experiment") and type(logger).__name__ == "WandbLogger":
         logger.experiment.finish()
     if trainer.interrupted or trainer.current_epoch < train_cfg.epochs:
@@ -186,7 +243,8 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
                                   f"{trainer.current_epoch} of {train_cfg.epochs} (a signal); no model folder was "
                                   f"written. Rerun the same command to resume from {ckpt}")
     seconds = time.perf_counter() - t0
-    metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    # a resumed fit with no epoch left logs nothing: the checkpoint's last-epoch metrics stand in
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items()} or dict(module.restored_metrics)
     out = []
     if trainer.is_global_zero:
         commit = git_commit()
@@ -205,17 +263,12 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
                     "weights": train_cfg.weights, "git": commit, "metrics": final, "resumed": resume,
                     "trained_with": list(layers), "seconds": round(seconds, 3), "nonfinite_replaced": data.nonfinite,
                     "samples": {"train": len(data.datamodule.train_set), "val": len(data.datamodule.val_set)}}
+            info["recipe"] = model_recipe(data, v, c)
+            info["recipe_key"] = recipe_key(info["recipe"])
             save_model(model_dir(lib_dir, family, view_set, v), module.final_state(v), info)
             out.append({"family": family, "view_set": view_set, "layers": v, "metrics": final})
         ckpt.unlink(missing_ok=True)
-        for d in (work, work.parent):
-            try:
-                d.rmdir()  # only when empty (logs of other runs stay)
-            except OSError:
-                pass
     trainer.strategy.barrier("thor2exp-export")
-    if bar is not None:
-        bar.update(len(layers))
     return out
 
 
@@ -224,55 +277,118 @@ def _group_cost(data: LibraryData, layers: Sequence[int]) -> int:
     return len(data.datamodule.train_set) * sum(layers) * data.per_layer_dim
 
 
-def _train_worker(family: str, view_set: str, layers: list[int], c: Mapping[str, Any], run_dir: str,
-                  lib_dir: str) -> list[dict[str, Any]]:
-    """One group in a pool worker: reload the (already prepared) data, train, write the model folders."""
-    dataset = dict(c["dataset"])
-    data = library_data(family, view_set, dataset["root"], c["cache_dir"], descriptor=c.get("descriptor"),
-                        colornet=c.get("colornet"), split=c.get("split"), batch_size=int(c.get("batch_size", 32)),
-                        seed=int(c["seed"]), num_workers=int(c.get("num_workers", 0)), prepare=False, progress=False)
-    return _train_group(data, layers, dict(c, progress=False), Path(run_dir), Path(lib_dir), None)
+def _train_worker(group: int, family: str, view_set: str, layers: list[int], c: Mapping[str, Any], run_dir: str,
+                  lib_dir: str) -> dict[str, Any]:
+    """One group in a pool worker (:mod:`thor2exp.models.workers`): reload the (already prepared) data, train,
+    write the model folders. A SIGTERM (the parent stopping the pool, or the parent's death) unwinds the training
+    and ends the worker with status 143; its last checkpoint stays."""
+    try:
+        dataset = dict(c["dataset"])
+        data = library_data(family, view_set, dataset["root"], c["cache_dir"], descriptor=c.get("descriptor"),
+                            colornet=c.get("colornet"), split=c.get("split"), batch_size=int(c.get("batch_size", 32)),
+                            seed=int(c["seed"]), num_workers=int(c.get("num_workers", 0)), prepare=False,
+                            progress=False)
+        models = _train_group_safely(data, layers, dict(c, progress=False), Path(run_dir), Path(lib_dir),
+                                     worker_report(group))
+    except Interrupted as e:
+        exit_interrupted(e)
+        raise
+    return {"models": models, "threads": WORKER_STATE.get("threads")}
 
 
 def _train_parallel(work: list[tuple[LibraryData, list[int]]], c: Mapping[str, Any], run_dir: Path, lib_dir: Path,
-                    bar, n_jobs: int) -> list[list[dict[str, Any]]]:
-    """Train the groups of ``work`` in ``n_jobs`` spawned processes, the largest first; results in ``work``'s order.
+                    bar: ModelsBar, n_jobs: int, plan: Mapping[str, Any]) -> tuple[list[list[dict[str, Any]]], list[int]]:
+    """Train the groups of ``work`` in ``n_jobs`` spawned processes, the largest first; returns the results in
+    ``work``'s order and the torch thread counts the workers reported.
 
     Every group seeds itself (``seed_everything``, its models' own generators, its loader's shuffle generator), so
-    its weights are byte-identical to a sequential run (tested). A SIGINT / SIGTERM reaches the workers through
-    :mod:`thor2exp.interrupt` (the app's handler terminates them); each keeps its last checkpoint for a resume."""
+    its weights are byte-identical to a sequential run (tested). Workers get ``plan["threads"]`` threads each
+    (:func:`~thor2exp.models.workers.thread_plan`), stop when the parent dies, and report their epochs to ``bar``.
+    A SIGINT / SIGTERM of the parent (:mod:`thor2exp.interrupt`, the app runner's handler) terminates them; each
+    unwinds and keeps its last checkpoint for a resume."""
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
     from multiprocessing import get_context
 
+    from ..interrupt import stop_workers
+
+    ctx = get_context("spawn")
+    progress_queue = ctx.Queue()
+    pump = ProgressPump(progress_queue, bar.report)
     order = sorted(range(len(work)), key=lambda i: -_group_cost(*work[i]))
     results: list[list[dict[str, Any]] | None] = [None] * len(work)
-    pool = ProcessPoolExecutor(max_workers=min(n_jobs, len(work)), mp_context=get_context("spawn"))
+    pool = ProcessPoolExecutor(max_workers=min(n_jobs, len(work)), mp_context=ctx, initializer=init_worker,
+                               initargs=(os.getpid(), int(plan["threads"]), progress_queue))
+    threads = set()
     try:
-        pending = {pool.submit(_train_worker, work[i][0].family, work[i][0].view_set, work[i][1], dict(c),
-                               str(run_dir), str(lib_dir)): i for i in order}
+        with child_environment(plan["env"]):  # the workers start with their thread counts (before torch loads)
+            pending = {pool.submit(_train_worker, i, work[i][0].family, work[i][0].view_set, work[i][1], dict(c),
+                                   str(run_dir), str(lib_dir)): i for i in order}
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
                 i = pending.pop(fut)
-                results[i] = fut.result()
-                if bar is not None:
-                    bar.update(len(work[i][1]))
+                r = fut.result()
+                results[i] = r["models"]
+                threads.add(r["threads"])
+                bar.finish(i)
     except BaseException as e:
-        from ..interrupt import stop_workers
-
         pool.shutdown(wait=False, cancel_futures=True)
         stop_workers()  # the other group's worker must not train on after a failure (its checkpoint stays)
-        if isinstance(e, KeyboardInterrupt):  # thor2-train's Ctrl-C (thor2-run's handler raises Interrupted)
-            left = [f"{d.family}/{d.view_set}/{_run_name(v)}" for (d, v), r in zip(work, results) if r is None]
-            raise TrainingInterrupted(
-                f"training of {', '.join(left)} was interrupted (KeyboardInterrupt); no model folder was written for "
-                f"them. Rerun the same command to resume from their checkpoints under "
-                f"{lib_dir}/<family>/<view_set>/_work/") from e
+        if isinstance(e, BrokenProcessPool):
+            raise TrainingInterrupted(f"a training worker process ended without a result (killed by a signal or "
+                                      f"out of memory?); the other one was stopped, every finished model and "
+                                      f"checkpoint is kept: rerun the same command to resume") from e
         raise
+    finally:
+        pump.close()
     pool.shutdown(wait=True)
-    return [r or [] for r in results]
+    return [r or [] for r in results], sorted(threads)
 
 
+def _stop_report(work: Sequence[tuple[LibraryData, list[int]]], lib_dir: Path, epochs: int) -> str:
+    """What an interrupted run kept, checked on disk after its workers stopped: finished models, the checkpoints
+    that exist (with their epoch) and the groups that restart."""
+    finished, ckpts, restart = 0, [], []
+    for data, layers in work:
+        name = f"{data.family}/{data.view_set}/{_run_name(layers)}"
+        if all((model_dir(lib_dir, data.family, data.view_set, v) / MODEL_JSON).is_file() for v in layers):
+            finished += len(layers)
+            continue
+        ckpt = lib_dir / data.family / data.view_set / "_work" / _run_name(layers) / "last.ckpt"
+        if ckpt.is_file():
+            n = checkpoint_epoch(ckpt)
+            ckpts.append(f"{ckpt.relative_to(lib_dir)} (after epoch {'?' if n is None else n} of {epochs})")
+        else:
+            restart.append(name)
+    parts = [f"library_dir={lib_dir.resolve()}: {finished} model(s) finished by this run"]
+    parts += ["checkpoints to resume from: " + ", ".join(ckpts)] if ckpts else ["no checkpoint written yet"]
+    if restart and ckpts:
+        parts.append("no checkpoint yet (they restart): " + ", ".join(restart))
+    return "; ".join(parts)
+
+
+def _names_a_full_disk(fn):
+    """``run_train`` raises :class:`DiskFullError` (naming the file and the key to change) where a write ran
+    out of space, instead of the bare ``OSError``."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
+        try:
+            return fn(cfg, run_dir)
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            path = Path(e.filename) if getattr(e, "filename", None) else Path(run_dir)
+            lib = Path(str((to_plain(cfg) or {}).get("library_dir") or "")).resolve()
+            key = "library_dir" if lib in path.resolve().parents or path.resolve() == lib else "paths.output_root"
+            raise DiskFullError(path, key) from e
+
+    return wrapper
+
+
+@_names_a_full_disk
 def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     """Train (or skip / resume) every model of ``family`` × ``view_set`` × l; return and write the summary."""
     t0 = time.perf_counter()
@@ -322,26 +438,35 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
             want = list(range(1, data.max_layers + 1)) if c.get("layers") is None else [int(v) for v in c["layers"]]
             if any(v < 1 for v in want):
                 raise ConfigError(f"train_app.layers={want}: layer counts start at 1")
-            done = [v for v in want if _finished(model_dir(lib_dir, family, view_set, v), data, seed)]
+            done = [v for v in want
+                    if _finished(model_dir(lib_dir, family, view_set, v), data, seed, model_recipe(data, v, c))]
             todo = [v for v in want if v not in done]
             jobs.append((with_nonfinite_count(data) if todo else data, want, todo))
     n_todo = sum(len(t) for _, _, t in jobs)
-    bar = None
-    if rank == 0 and bool(c.get("progress", True)):
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_todo, desc="models", unit="model", position=0, leave=True)
     work = [(data, layers) for data, _, todo in jobs if todo
             for layers in ([todo] if bool(c.get("group", True)) else [[v] for v in todo])]
+    bar = ModelsBar(n_todo, {i: len(layers) for i, (_, layers) in enumerate(work)},
+                    enabled=rank == 0 and bool(c.get("progress", True)))
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    parallel = None
     try:
         if n_jobs <= 1 or len(work) <= 1 or world > 1:
-            results = [_train_group(data, layers, c, run_dir, lib_dir, bar) for data, layers in work]
+            results = []
+            for i, (data, layers) in enumerate(work):
+                results.append(_train_group_safely(data, layers, c, run_dir, lib_dir, functools.partial(bar.report, i)))
+                bar.finish(i)
         else:
-            results = _train_parallel(work, c, run_dir, lib_dir, bar, n_jobs)
+            plan = thread_plan(min(n_jobs, len(work)))
+            parallel = {"jobs": min(n_jobs, len(work)), "threads_per_job": plan["threads"], "threads_from": plan["source"]}
+            log.info("jobs=%d: %d worker processes with %d torch / BLAS thread(s) each (%s)", n_jobs,
+                     parallel["jobs"], plan["threads"], plan["source"])
+            results, parallel["worker_threads"] = _train_parallel(work, c, run_dir, lib_dir, bar, n_jobs, plan)
+    except Interrupted as e:
+        bar.close()
+        e.kept = _stop_report(work, lib_dir, TrainParams.from_config(c.get("train")).epochs)
+        raise
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     trained: list[dict[str, Any]] = [t for r in results for t in r]
     summary = {
         "library_dir": str(lib_dir),
@@ -351,6 +476,7 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                   "samples": d.summary.get("samples"), "missing_samples": d.summary.get("missing")}
                  for d, w, t in jobs],
         "trained": trained,
+        "parallel": parallel,
         "seconds": round(time.perf_counter() - t0, 3),
     }
     if rank == 0:
@@ -361,15 +487,14 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
 
 def _format_summary(s: Mapping[str, Any]) -> str:
     lines = ["thor2-train summary", f"  library      {s['library_dir']}"]
-    for j in s["jobs"]:
+    for j in s["jobs"]:  # one line per (family, view set): what was trained, with each model's val/acc
+        accs = {t["layers"]: t["metrics"].get("val/acc") for t in s["trained"]
+                if (t["family"], t["view_set"]) == (j["family"], j["view_set"])}
+        acc = " ".join(f"L{v} {'n/a' if a is None else f'{100 * a:.1f}'}" for v, a in sorted(accs.items()))
         lines.append(f"  {j['family']}/{j['view_set']:<6} L_max={j['max_layers']} trained {j['trained'] or '-'} "
                      f"skipped {j['skipped'] or '-'}  samples {j['samples']} (missing {j['missing_samples']}), "
                      f"non-finite values replaced "
-                     f"{'(not counted: nothing to train)' if j['nonfinite_replaced'] is None else j['nonfinite_replaced']}")
-    for t in s["trained"]:
-        m = t["metrics"]
-        acc = m.get("val/acc")
-        lines.append(f"  {t['family']}/{t['view_set']}/L{t['layers']}: val/acc "
-                     f"{'n/a' if acc is None else f'{100 * acc:.2f} %'}")
+                     f"{'(not counted: nothing to train)' if j['nonfinite_replaced'] is None else j['nonfinite_replaced']}"
+                     + (f"; val/acc % {acc}" if acc else ""))
     lines.append(f"  seconds      {s['seconds']:.1f}")
     return "\n".join(lines)

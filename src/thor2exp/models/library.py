@@ -6,13 +6,22 @@ complete or does not exist)::
     <library_dir>/<family>/<view_set>/L<l>/weights.safetensors   the ThorMLP state dict (safetensors: no pickle)
     <library_dir>/<family>/<view_set>/L<l>/model.json            format, architecture, class names in order,
                                                                   input size, descriptor cache key, colour
-                                                                  network key, seed, recipe, git commit,
-                                                                  final metrics, tensor shapes
+                                                                  network key, seed, recipe + its key, git
+                                                                  commit, final metrics, tensor shapes, the
+                                                                  SHA-256 of the weights file
+
+Integrity: :func:`load_model` (every reader: ``ModelLibrary``, ``thor2-eval``, ``thor2-recognize``) checks the
+weights file's SHA-256 against ``model.json`` and raises a :class:`~thor2exp.errors.DatasetError` naming the
+file on a mismatch. Folders of format version 1 (written before checksums) still load, with one warning per
+process saying that their weights cannot be checked; ``thor2-train`` does not reuse them (it cannot tell their
+recipe), it asks for them to be deleted and retrained.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
 import shutil
 from dataclasses import dataclass
@@ -21,15 +30,20 @@ from typing import Any, Iterator, Mapping
 
 import torch
 
-from ..errors import ConfigError
-from ..runinfo import atomic_write_text
+from ..errors import ConfigError, DatasetError, DiskFullError, is_disk_full
+from ..runinfo import atomic_write_bytes, atomic_write_text
 from .mlp import ThorMLP
 
 __all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION", "WEIGHTS_FILE", "MODEL_JSON", "model_dir", "save_model",
-           "load_model", "read_model_json", "check_keys", "LoadedModel", "ModelLibrary"]
+           "load_model", "read_model_json", "check_keys", "LoadedModel", "ModelLibrary", "sha256_hex",
+           "READABLE_VERSIONS"]
+
+log = logging.getLogger(__name__)
 
 MODEL_FORMAT = "thor2exp.model"
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2
+#: Versions :func:`read_model_json` accepts (1: no weights checksum, no recipe).
+READABLE_VERSIONS = (1, 2)
 WEIGHTS_FILE = "weights.safetensors"
 MODEL_JSON = "model.json"
 
@@ -38,24 +52,39 @@ def model_dir(library_dir: str | Path, family: str, view_set: str, layers: int) 
     return Path(library_dir) / family / view_set / f"L{int(layers)}"
 
 
-def save_model(folder: str | Path, state: Mapping[str, torch.Tensor], info: Mapping[str, Any]) -> Path:
-    """Write ``weights.safetensors`` + ``model.json`` into a temporary sibling and rename it to ``folder``."""
-    from safetensors.torch import save_file
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def save_model(folder: str | Path, state: Mapping[str, torch.Tensor], info: Mapping[str, Any],
+               key: str = "library_dir") -> Path:
+    """Write ``weights.safetensors`` + ``model.json`` (with the weights' SHA-256) into a temporary sibling and
+    rename it to ``folder``. Both files get the same mode (0666 minus the umask). A failure leaves no temporary
+    folder; a full disk raises :class:`DiskFullError` naming ``key``."""
+    from safetensors.torch import save
 
     folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = folder.parent / f".{folder.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
-    save_file(tensors, str(tmp / WEIGHTS_FILE), metadata={"format": MODEL_FORMAT})
-    doc = dict(info, format=MODEL_FORMAT, format_version=MODEL_FORMAT_VERSION, weights=WEIGHTS_FILE,
-               tensors={k: {"shape": list(v.shape), "dtype": str(v.dtype).replace("torch.", "")}
-                        for k, v in tensors.items()})
-    atomic_write_text(tmp / MODEL_JSON, json.dumps(doc, indent=2, sort_keys=True, default=str))
-    if folder.exists():
-        shutil.rmtree(folder)
-    os.replace(tmp, folder)
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+        blob = save(tensors, metadata={"format": MODEL_FORMAT})
+        atomic_write_bytes(tmp / WEIGHTS_FILE, blob)
+        doc = dict(info, format=MODEL_FORMAT, format_version=MODEL_FORMAT_VERSION, weights=WEIGHTS_FILE,
+                   sha256={WEIGHTS_FILE: sha256_hex(blob)},
+                   tensors={k: {"shape": list(v.shape), "dtype": str(v.dtype).replace("torch.", "")}
+                            for k, v in tensors.items()})
+        atomic_write_text(tmp / MODEL_JSON, json.dumps(doc, indent=2, sort_keys=True, default=str))
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.replace(tmp, folder)
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, Exception) and is_disk_full(e):
+            raise DiskFullError(folder, key) from e
+        raise
     return folder
 
 
@@ -67,7 +96,10 @@ def read_model_json(folder: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: no model.json; this is not a model folder (train it with thor2-train)") from e
     except (OSError, ValueError) as e:
         raise ConfigError(f"{path}: unreadable model.json ({e}); delete the folder and train the model again") from e
-    if doc.get("format") != MODEL_FORMAT or doc.get("format_version") != MODEL_FORMAT_VERSION:
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: holds a JSON {type(doc).__name__}, not the object a model.json is; delete the "
+                          f"folder and train the model again")
+    if doc.get("format") != MODEL_FORMAT or doc.get("format_version") not in READABLE_VERSIONS:
         raise ConfigError(f"{path}: format {doc.get('format')} v{doc.get('format_version')}, expected "
                           f"{MODEL_FORMAT} v{MODEL_FORMAT_VERSION}; retrain the model")
     return doc
@@ -98,18 +130,35 @@ class LoadedModel:
         return int(self.info["layers"])
 
 
-def load_model(folder: str | Path) -> LoadedModel:
-    """Rebuild the ThorMLP of a model folder; its weights must match ``model.json`` tensor by tensor."""
+def load_model(folder: str | Path, warn_unchecked: bool = True) -> LoadedModel:
+    """Rebuild the ThorMLP of a model folder; its weights file must have the SHA-256 recorded in ``model.json``
+    (:class:`DatasetError` naming the file otherwise) and match it tensor by tensor. A folder without a checksum
+    (format v1) loads with a logged warning (``warn_unchecked=False``: the caller warns)."""
     from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from safetensors.torch import load
 
     folder = Path(folder)
     doc = read_model_json(folder)
     arch = doc["architecture"]
     model = ThorMLP(int(arch["input_dim"]), int(arch["n_classes"]), arch["params"], seed=int(doc.get("model_seed", 0)))
-    wpath = folder / doc.get("weights", WEIGHTS_FILE)
+    name = doc.get("weights", WEIGHTS_FILE)
+    wpath = folder / name
     try:
-        state = load_file(str(wpath))
+        blob = wpath.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"{wpath}: unreadable weights ({e}); delete {folder} and train the model again") from e
+    recorded_sha = (doc.get("sha256") or {}).get(name) if isinstance(doc.get("sha256"), Mapping) else None
+    if recorded_sha is not None:
+        actual = sha256_hex(blob)
+        if actual != recorded_sha:
+            raise DatasetError(wpath, f"SHA-256 {actual[:16]}... differs from the {recorded_sha[:16]}... recorded in "
+                                      f"{folder / MODEL_JSON}: the weights were changed or corrupted after training; "
+                                      f"delete {folder} and train the model again")
+    elif warn_unchecked:
+        log.warning("%s: written before weights checksums (model.json v%s), so its weights cannot be checked; "
+                    "retrain it to get one", folder, doc.get("format_version"))
+    try:
+        state = load(blob)
     except (OSError, SafetensorError) as e:
         raise ConfigError(f"{wpath}: unreadable weights ({e}); delete {folder} and train the model again") from e
     expect = model.state_dict()
@@ -145,13 +194,20 @@ class ModelLibrary:
         if not root.is_dir():
             raise ConfigError(f"model library {root}: no such folder (train it with thor2-train library_dir={root})")
         models = {}
+        unchecked = []
         for mj in sorted(root.glob(f"*/*/L*/{MODEL_JSON}")):
             folder = mj.parent
-            lm = load_model(folder)
+            lm = load_model(folder, warn_unchecked=False)
             key = (str(lm.info["family"]), str(lm.info["view_set"]), int(lm.info["layers"]))
             models[key] = lm
+            if not isinstance(lm.info.get("sha256"), Mapping):
+                unchecked.append(key)
         if not models:
             raise ConfigError(f"model library {root}: no model folders (<family>/<view_set>/L<l>/model.json)")
+        if unchecked:  # one line for the library, not one per model
+            log.warning("model library %s: %d of %d models were written before weights checksums (model.json v1), "
+                        "so their weights cannot be checked; retrain them to get one", root, len(unchecked),
+                        len(models))
         return cls(root, models)
 
     def __getitem__(self, key: tuple[str, str, int]) -> LoadedModel:

@@ -23,7 +23,8 @@ from ..errors import ConfigError
 from .group import ModelGroup
 from .mlp import MLPParams
 
-__all__ = ["TrainParams", "lr_at_epoch", "make_optimizer", "LibraryModule", "WEIGHT_CHOICES", "OPTIMIZER_IMPLS"]
+__all__ = ["TrainParams", "lr_at_epoch", "make_optimizer", "LibraryModule", "WEIGHT_CHOICES", "OPTIMIZER_IMPLS",
+           "global_rng_state", "set_global_rng_state"]
 
 WEIGHT_CHOICES = ("last", "best")
 OPTIMIZER_IMPLS = ("foreach", "fused", "for_loop")
@@ -88,6 +89,35 @@ def make_optimizer(parameters, params: TrainParams) -> torch.optim.Adam:
                             **impl)
 
 
+def global_rng_state() -> dict[str, Any]:
+    """Python's, NumPy's and torch's global RNG states as plain values and tensors (``torch.load(weights_only=True)``
+    reads them back; no pickle)."""
+    import random
+
+    import numpy as np
+
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy": {"kind": str(kind), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "gauss": float(gauss)},
+            "python": {"version": int(version), "internal": list(internal), "gauss_next": gauss_next}}
+
+
+def set_global_rng_state(state: Mapping[str, Any]) -> None:
+    """Restore what :func:`global_rng_state` returned."""
+    import random
+
+    import numpy as np
+
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), int(n["pos"]), int(n["has_gauss"]),
+                         float(n["gauss"])))
+    py = state["python"]
+    random.setstate((int(py["version"]), tuple(int(v) for v in py["internal"]), py["gauss_next"]))
+
+
 class LibraryModule(L.LightningModule):
     """The models l ∈ ``layers`` of one (family, view set), trained together (one model: ``layer_counts=[l]``).
 
@@ -118,6 +148,9 @@ class LibraryModule(L.LightningModule):
         self.best_acc = [-1.0] * n
         self.best_states: list[dict[str, torch.Tensor] | None] = [None] * n
         self.best_epoch = [-1] * n
+        #: The metrics logged by the last epoch of the checkpoint this module resumed from (used when the resumed
+        #: run has no epoch left to train).
+        self.restored_metrics: dict[str, float] = {}
 
     # -- optimisation -------------------------------------------------------------------------------------
     def configure_optimizers(self):
@@ -180,10 +213,14 @@ class LibraryModule(L.LightningModule):
                 self.best_acc[i], self.best_epoch[i] = a, int(self.current_epoch)
                 self.best_states[i] = {k: v.detach().clone() for k, v in self.group.models[i].state_dict().items()}
 
-    # -- checkpoints: model generators and best weights travel with the Lightning checkpoint ----------------
+    # -- checkpoints: model generators, global RNG states, best weights and the last epoch's metrics travel
+    #    with the Lightning checkpoint (weights, BN buffers, optimizer state and loops are Lightning's), so a
+    #    resumed run continues bit for bit (the loader's shuffle generator is the DataModule's state) ---------
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["thor2exp"] = {
             "generators": [m.generator.get_state() for m in self.group.models],
+            "rng": global_rng_state(),
+            "metrics": {k: float(v) for k, v in self.trainer.callback_metrics.items()} if self._trainer else {},
             "best_acc": list(self.best_acc), "best_epoch": list(self.best_epoch),
             "best_states": [s if s is not None else {} for s in self.best_states]}
 
@@ -193,6 +230,9 @@ class LibraryModule(L.LightningModule):
             return
         for m, st in zip(self.group.models, extra["generators"]):
             m.generator.set_state(st)
+        if extra.get("rng"):
+            set_global_rng_state(extra["rng"])
+        self.restored_metrics = dict(extra.get("metrics") or {})
         self.best_acc = list(extra["best_acc"])
         self.best_epoch = list(extra["best_epoch"])
         self.best_states = [s or None for s in extra["best_states"]]

@@ -20,16 +20,20 @@ composed config. Steps:
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
-import os
+import signal
 import time
 from pathlib import Path
 from typing import Any, Mapping
 
 from ..config import to_plain
-from ..errors import ConfigError, require_keys
-from ..runinfo import atomic_write_text, git_commit, write_run_info
+from ..errors import ConfigError, DiskFullError, is_disk_full, require_keys
+from ..interrupt import Interrupted
+from ..runinfo import atomic_write_bytes, atomic_write_text, git_commit, write_run_info
+from .checkpoint import AtomicCheckpointIO, checkpoint_epoch
+from .console import ModelsBar, epoch_progress, quiet_lightning
 
 __all__ = ["run_vit", "load_vit", "resolve_precision", "vit_note", "MODEL_FILE", "MODEL_JSON"]
 
@@ -99,18 +103,29 @@ def _epoch_checkpoint(path: Path):
         """``last.ckpt`` after every training epoch, written atomically (temporary file + rename)."""
 
         def on_train_epoch_end(self, trainer, module) -> None:
-            if trainer.fast_dev_run or not trainer.is_global_zero:
+            if trainer.fast_dev_run:
                 return
-            tmp = path.with_suffix(".tmp")
-            trainer.save_checkpoint(str(tmp), weights_only=False)  # optimizer + loops too: a rerun resumes
-            os.replace(tmp, path)
+            # optimizer + loops too: a rerun resumes; atomic through the Trainer's AtomicCheckpointIO plugin
+            trainer.save_checkpoint(str(path), weights_only=False)
 
     return EpochCheckpoint()
 
 
+def _vit_kept(ckpt: Path, out_dir: Path, epochs: int) -> str:
+    """What an interrupted thor2-vit kept (checked on disk)."""
+    if ckpt.is_file():
+        n = checkpoint_epoch(ckpt)
+        return f"checkpoint {ckpt} (after epoch {'?' if n is None else n} of {epochs}); the model folder {out_dir} " \
+               f"is written when training ends"
+    return f"no checkpoint written yet (the first one comes after epoch 1): a rerun starts {out_dir} afresh"
+
+
 def load_vit(folder: str | Path):
-    """(RGBDViT, model.json dict) of a finished ``thor2-vit`` model folder (no Hydra, no pickle)."""
-    from safetensors.torch import load_file
+    """(RGBDViT, model.json dict) of a finished ``thor2-vit`` model folder (no Hydra, no pickle). The weights
+    must have the SHA-256 recorded in ``model.json`` (folders written before checksums are not checked)."""
+    from safetensors.torch import load
+
+    from .library import sha256_hex
 
     from ..errors import DatasetError
     from .vit import RGBDViT, ViTParams
@@ -119,10 +134,22 @@ def load_vit(folder: str | Path):
     meta_path = folder / MODEL_JSON
     if not meta_path.is_file():
         raise DatasetError(meta_path, "missing; not a finished thor2-vit model folder")
-    meta = json.loads(meta_path.read_text())
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as e:
+        raise DatasetError(meta_path, f"unreadable ({e}); delete {folder} and train the ViT again") from e
+    if not isinstance(meta, dict):
+        raise DatasetError(meta_path, f"a JSON {type(meta).__name__}, not the object a model.json is; delete "
+                                      f"{folder} and train the ViT again")
+    wpath = folder / MODEL_FILE
+    blob = wpath.read_bytes()
+    recorded = (meta.get("sha256") or {}).get(MODEL_FILE) if isinstance(meta.get("sha256"), dict) else None
+    if recorded is not None and sha256_hex(blob) != recorded:
+        raise DatasetError(wpath, f"SHA-256 differs from the one recorded in {meta_path}: the weights were changed "
+                                  f"or corrupted after training; delete {folder} and train the ViT again")
     params = ViTParams.from_config({**meta["model"], "weights": None})
     model = RGBDViT(params, int(meta["n_classes"]))
-    model.load_state_dict(load_file(str(folder / MODEL_FILE)))
+    model.load_state_dict(load(blob))
     return model.eval(), meta
 
 
@@ -231,24 +258,45 @@ def run_vit(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                 raise ConfigError(f"{ckpt}: the interrupted run had other settings; delete {work} to start afresh")
         module = ViTModule(**hparams)
         logger = _logger(c.get("logger"), run_dir / "logs")
-        trainer = L.Trainer(max_epochs=train_cfg.epochs, logger=logger, callbacks=[_epoch_checkpoint(ckpt)],
-                            enable_checkpointing=False, num_sanity_val_steps=0, default_root_dir=str(work),
-                            enable_progress_bar=bool(c["progress"]), **tk)
-        trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt) if resume else None, weights_only=True)
+        # one progress bar for the stage (epochs, thor2exp.models.console), none of Lightning's, no boilerplate
+        bar = ModelsBar(1, {0: 1}, enabled=bool(c["progress"]), desc="vit")
+        try:
+            with quiet_lightning():
+                trainer = L.Trainer(max_epochs=train_cfg.epochs, logger=logger,
+                                    callbacks=[_epoch_checkpoint(ckpt), epoch_progress(functools.partial(bar.report, 0))],
+                                    enable_checkpointing=False, plugins=[AtomicCheckpointIO("output_root")],
+                                    num_sanity_val_steps=0, default_root_dir=str(work), enable_progress_bar=False,
+                                    **tk)
+                trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt) if resume else None, weights_only=True)
+        except (KeyboardInterrupt, SystemExit, Interrupted) as e:
+            # Lightning turns a SIGINT it catches into exit(1) and a SIGTERM into exit(0); the app runner's handler
+            # raises Interrupted first. Either way: 130 / 143 and what is kept.
+            from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+            signum = e.signum if isinstance(e, Interrupted) else (
+                signal.SIGTERM if isinstance(e, SIGTERMException) else signal.SIGINT)
+            raise Interrupted(signum, kept=_vit_kept(ckpt, out_dir, train_cfg.epochs)) from e
+        finally:
+            bar.close()
         if not fast and trainer.current_epoch < train_cfg.epochs:
-            raise KeyboardInterrupt(f"ViT training {c['name']} stopped at epoch {trainer.current_epoch}; rerun to "
-                                    f"resume from {ckpt}")
+            raise Interrupted(signal.SIGTERM, kept=_vit_kept(ckpt, out_dir, train_cfg.epochs))
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
         vit = module.vit.eval()
         summary.update(trained=True, resumed=resume, metrics=metrics)
         if not fast:
-            from safetensors.torch import save_file
+            from safetensors.torch import save
 
-            out_dir.mkdir(parents=True, exist_ok=True)
-            tmp = out_dir / (MODEL_FILE + ".tmp")
-            save_file({k: v.detach().cpu().contiguous() for k, v in vit.state_dict().items()}, str(tmp))
-            os.replace(tmp, out_dir / MODEL_FILE)
+            from .library import sha256_hex
+
+            blob = save({k: v.detach().cpu().contiguous() for k, v in vit.state_dict().items()})
+            try:  # same mode as model.json (0666 minus the umask); no temporary file left on a failure
+                atomic_write_bytes(out_dir / MODEL_FILE, blob)
+            except OSError as e:
+                if is_disk_full(e):
+                    raise DiskFullError(out_dir / MODEL_FILE, "output_root") from e
+                raise
             meta = {"format": "thor2exp.vit", "version": 1, "hparams": hparams, "model": model_cfg.to_dict(),
+                    "sha256": {MODEL_FILE: sha256_hex(blob)},
                     "n_classes": dm.n_classes, "class_names": list(dm.class_names), "crops": dm.crops.to_dict(),
                     "metrics": metrics, "epochs": trainer.current_epoch, "data": summary["data"], "git": git_commit(),
                     "seconds": round(time.perf_counter() - t0, 3)}
