@@ -533,12 +533,19 @@ def test_weights_checksum_json_shape_and_file_modes(lib, tmp_path):
     finally:
         os.umask(old_mask)
     folder = tmp_path / "library" / "m1" / "side" / "L1"
-    w, mj = folder / "weights.safetensors", folder / "model.json"
-    assert w.stat().st_mode & 0o777 == mj.stat().st_mode & 0o777 == 0o664  # 0666 minus the umask, both files
+    w, mj, bn = folder / "weights.safetensors", folder / "model.json", folder / "bn_recalibrated.safetensors"
+    modes = {f.name: f.stat().st_mode & 0o777 for f in (w, mj, bn)}
+    assert set(modes.values()) == {0o664}, modes  # 0666 minus the umask, every file of the folder
     info = json.loads(mj.read_text())
     import hashlib
 
-    assert info["sha256"] == {"weights.safetensors": hashlib.sha256(w.read_bytes()).hexdigest()}
+    assert info["sha256"] == {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in (w, bn)}
+    blob = bytearray(bn.read_bytes())
+    blob[-3] ^= 0x01  # the recalibrated BN statistics are checked where they are used
+    bn.write_bytes(bytes(blob))
+    assert load_model(folder).layers == 1
+    with pytest.raises(DatasetError, match=r"bn_recalibrated.safetensors: SHA-256 .* differs"):
+        load_model(folder, "recalibrated")
     blob = bytearray(w.read_bytes())
     blob[-5] ^= 0x10  # one flipped bit inside a tensor: same size, still a valid safetensors file
     w.write_bytes(bytes(blob))
@@ -645,9 +652,9 @@ def test_output_is_quiet_one_bar_and_one_line_per_group(lib, tmp_path):
     text = p.stdout + p.stderr
     assert not any(b in text for b in BOILERPLATE), text[-3000:]
     assert "Epoch" not in text and "models: 100%" in text  # our bar only, Lightning's none
-    summary = p.stdout[p.stdout.index("thor2-train summary"):].splitlines()
-    assert [ln.split()[0] for ln in summary[2:4]] == ["m1/front", "m1/top"] and len(summary) == 5, summary
-    assert "val/acc % L1" in summary[2] and "L2" in summary[2]
+    groups = [ln for ln in p.stdout.splitlines() if ln.startswith("thor2-train: m1/")]
+    assert [ln.split()[1] for ln in groups] == ["m1/front", "m1/top"], p.stdout[-3000:]
+    assert all("val acc (eval mode) L1" in ln and " L2 " in ln for ln in groups)
 
 
 def test_thread_plan_and_quiet_lightning_keep_real_warnings():

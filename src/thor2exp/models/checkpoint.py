@@ -21,6 +21,7 @@ Resume semantics (Lightning 2.6): a checkpoint written at the end of the 0-based
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
@@ -33,6 +34,8 @@ from ..errors import ConfigError, DiskFullError, is_disk_full
 
 __all__ = ["AtomicCheckpointIO", "epoch_checkpoint", "write_atomically", "group_lock", "remove_stale_temps",
            "checkpoint_epoch", "TEMP_MARK"]
+
+log = logging.getLogger(__name__)
 
 #: Temporary files are ``.<destination name><TEMP_MARK><pid>`` in the destination's folder.
 TEMP_MARK = ".tmp-"
@@ -172,6 +175,9 @@ def group_lock(work: str | Path, what: str) -> Iterator[Path]:
             raise ConfigError(f"{work}: another thor2-train process (pid {holder}) is training {what} into this "
                               f"library_dir right now; wait for it to finish (or stop it), or use another "
                               f"library_dir") from None
+        except OSError as e:  # a file system without locks (some network mounts): train unlocked, say so
+            log.warning("%s: cannot lock (%s); two runs on this library_dir at once would write the same "
+                        "checkpoint", lock, e)
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
         try:

@@ -4,14 +4,21 @@ Layout (one folder per model; written to a temporary folder and renamed into pla
 complete or does not exist)::
 
     <library_dir>/<family>/<view_set>/L<l>/weights.safetensors   the ThorMLP state dict (safetensors: no pickle)
+    <library_dir>/<family>/<view_set>/L<l>/bn_recalibrated.safetensors
+                                                                  every BatchNorm's running mean / variance
+                                                                  re-estimated on the training rows after
+                                                                  training (models.convergence; used only with
+                                                                  ``bn_statistics="recalibrated"``)
     <library_dir>/<family>/<view_set>/L<l>/model.json            format, architecture, class names in order,
                                                                   input size, descriptor cache key, colour
                                                                   network key, seed, recipe + its key, git
-                                                                  commit, final metrics, tensor shapes, the
-                                                                  SHA-256 of the weights file
+                                                                  commit, final metrics, convergence figures,
+                                                                  learning curves, tensor shapes, the SHA-256
+                                                                  of each weights file
 
 Integrity: :func:`load_model` (every reader: ``ModelLibrary``, ``thor2-eval``, ``thor2-recognize``) checks the
-weights file's SHA-256 against ``model.json`` and raises a :class:`~thor2exp.errors.DatasetError` naming the
+weights files' SHA-256 (``weights.safetensors``, and ``bn_recalibrated.safetensors`` where it is used) against
+``model.json`` and raises a :class:`~thor2exp.errors.DatasetError` naming the
 file on a mismatch. Folders of format version 1 (written before checksums) still load, with one warning per
 process saying that their weights cannot be checked; ``thor2-train`` does not reuse them (it cannot tell their
 recipe), it asks for them to be deleted and retrained.
@@ -34,9 +41,9 @@ from ..errors import ConfigError, DatasetError, DiskFullError, is_disk_full
 from ..runinfo import atomic_write_bytes, atomic_write_text
 from .mlp import ThorMLP
 
-__all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION", "WEIGHTS_FILE", "MODEL_JSON", "model_dir", "save_model",
-           "load_model", "read_model_json", "check_keys", "LoadedModel", "ModelLibrary", "sha256_hex",
-           "READABLE_VERSIONS"]
+__all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION", "WEIGHTS_FILE", "BN_RECALIBRATED_FILE", "MODEL_JSON",
+           "BN_STATISTICS", "model_dir", "save_model", "load_model", "read_model_json", "check_keys", "LoadedModel",
+           "ModelLibrary", "sha256_hex", "READABLE_VERSIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +52,10 @@ MODEL_FORMAT_VERSION = 2
 #: Versions :func:`read_model_json` accepts (1: no weights checksum, no recipe).
 READABLE_VERSIONS = (1, 2)
 WEIGHTS_FILE = "weights.safetensors"
+BN_RECALIBRATED_FILE = "bn_recalibrated.safetensors"
 MODEL_JSON = "model.json"
+#: which BatchNorm running statistics a loaded model uses: as trained (THOR), or re-estimated after training.
+BN_STATISTICS = ("trained", "recalibrated")
 
 
 def model_dir(library_dir: str | Path, family: str, view_set: str, layers: int) -> Path:
@@ -57,10 +67,10 @@ def sha256_hex(data: bytes) -> str:
 
 
 def save_model(folder: str | Path, state: Mapping[str, torch.Tensor], info: Mapping[str, Any],
-               key: str = "library_dir") -> Path:
-    """Write ``weights.safetensors`` + ``model.json`` (with the weights' SHA-256) into a temporary sibling and
-    rename it to ``folder``. Both files get the same mode (0666 minus the umask). A failure leaves no temporary
-    folder; a full disk raises :class:`DiskFullError` naming ``key``."""
+               bn_recalibrated: Mapping[str, torch.Tensor] | None = None, key: str = "library_dir") -> Path:
+    """Write ``weights.safetensors`` (+ ``bn_recalibrated.safetensors``) + ``model.json`` (with each weights
+    file's SHA-256) into a temporary sibling and rename it to ``folder``. All files get the same mode (0666 minus
+    the umask). A failure leaves no temporary folder; a full disk raises :class:`DiskFullError` naming ``key``."""
     from safetensors.torch import save
 
     folder = Path(folder)
@@ -76,6 +86,15 @@ def save_model(folder: str | Path, state: Mapping[str, torch.Tensor], info: Mapp
                    sha256={WEIGHTS_FILE: sha256_hex(blob)},
                    tensors={k: {"shape": list(v.shape), "dtype": str(v.dtype).replace("torch.", "")}
                             for k, v in tensors.items()})
+        if bn_recalibrated is not None:
+            bad = sorted(set(bn_recalibrated) - set(tensors))
+            if bad:
+                raise ValueError(f"bn_recalibrated: {bad} are not tensors of the model")
+            bn_blob = save({k: v.detach().cpu().contiguous() for k, v in bn_recalibrated.items()},
+                           metadata={"format": MODEL_FORMAT})
+            atomic_write_bytes(tmp / BN_RECALIBRATED_FILE, bn_blob)
+            doc["bn_recalibrated"] = BN_RECALIBRATED_FILE
+            doc["sha256"][BN_RECALIBRATED_FILE] = sha256_hex(bn_blob)
         atomic_write_text(tmp / MODEL_JSON, json.dumps(doc, indent=2, sort_keys=True, default=str))
         if folder.exists():
             shutil.rmtree(folder)
@@ -130,31 +149,44 @@ class LoadedModel:
         return int(self.info["layers"])
 
 
-def load_model(folder: str | Path, warn_unchecked: bool = True) -> LoadedModel:
+def _checked_bytes(path: Path, doc: Mapping[str, Any], folder: Path) -> bytes:
+    """The bytes of a weights file of ``folder``, checked against the SHA-256 ``model.json`` records for it (none
+    recorded: format v1, unchecked)."""
+    try:
+        blob = path.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"{path}: unreadable weights ({e}); delete {folder} and train the model again") from e
+    sums = doc.get("sha256")
+    recorded = sums.get(path.name) if isinstance(sums, Mapping) else None
+    if recorded is not None:
+        actual = sha256_hex(blob)
+        if actual != recorded:
+            raise DatasetError(path, f"SHA-256 {actual[:16]}... differs from the {str(recorded)[:16]}... recorded in "
+                                     f"{folder / MODEL_JSON}: the weights were changed or corrupted after training; "
+                                     f"delete {folder} and train the model again")
+    return blob
+
+
+def load_model(folder: str | Path, bn_statistics: str = "trained", warn_unchecked: bool = True) -> LoadedModel:
     """Rebuild the ThorMLP of a model folder; its weights file must have the SHA-256 recorded in ``model.json``
     (:class:`DatasetError` naming the file otherwise) and match it tensor by tensor. A folder without a checksum
-    (format v1) loads with a logged warning (``warn_unchecked=False``: the caller warns)."""
+    (format v1) loads with a logged warning (``warn_unchecked=False``: the caller warns).
+
+    ``bn_statistics="recalibrated"``: every BatchNorm's running mean / variance from ``bn_recalibrated.safetensors``
+    (re-estimated on the training rows after training; the ``bn_recalibration`` ablation) instead of the trained
+    ones."""
     from safetensors import SafetensorError
     from safetensors.torch import load
 
+    if bn_statistics not in BN_STATISTICS:
+        raise ConfigError(f"bn_statistics={bn_statistics!r}: choose one of {list(BN_STATISTICS)}")
     folder = Path(folder)
     doc = read_model_json(folder)
     arch = doc["architecture"]
     model = ThorMLP(int(arch["input_dim"]), int(arch["n_classes"]), arch["params"], seed=int(doc.get("model_seed", 0)))
-    name = doc.get("weights", WEIGHTS_FILE)
-    wpath = folder / name
-    try:
-        blob = wpath.read_bytes()
-    except OSError as e:
-        raise ConfigError(f"{wpath}: unreadable weights ({e}); delete {folder} and train the model again") from e
-    recorded_sha = (doc.get("sha256") or {}).get(name) if isinstance(doc.get("sha256"), Mapping) else None
-    if recorded_sha is not None:
-        actual = sha256_hex(blob)
-        if actual != recorded_sha:
-            raise DatasetError(wpath, f"SHA-256 {actual[:16]}... differs from the {recorded_sha[:16]}... recorded in "
-                                      f"{folder / MODEL_JSON}: the weights were changed or corrupted after training; "
-                                      f"delete {folder} and train the model again")
-    elif warn_unchecked:
+    wpath = folder / doc.get("weights", WEIGHTS_FILE)
+    blob = _checked_bytes(wpath, doc, folder)
+    if not isinstance(doc.get("sha256"), Mapping) and warn_unchecked:
         log.warning("%s: written before weights checksums (model.json v%s), so its weights cannot be checked; "
                     "retrain it to get one", folder, doc.get("format_version"))
     try:
@@ -176,9 +208,33 @@ def load_model(folder: str | Path, warn_unchecked: bool = True) -> LoadedModel:
     if extra:
         raise ConfigError(f"{wpath}: unexpected tensors {extra[:5]}; they do not belong to the architecture in "
                           f"{folder / MODEL_JSON}")
+    if bn_statistics == "recalibrated":
+        state = dict(state)
+        state.update(_recalibrated(folder, doc, expect))
     model.load_state_dict(state)
     model.eval()
     return LoadedModel(model=model, info=doc, path=folder)
+
+
+def _recalibrated(folder: Path, doc: Mapping[str, Any], expect: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    name = doc.get("bn_recalibrated")
+    if not name:
+        raise ConfigError(f"{folder / MODEL_JSON}: no recalibrated BatchNorm statistics (trained before they were "
+                          f"recorded); retrain the library to use bn_statistics=recalibrated")
+    path = folder / str(name)
+    try:
+        stats = load(_checked_bytes(path, doc, folder))
+    except SafetensorError as e:
+        raise ConfigError(f"{path}: unreadable recalibrated BatchNorm statistics ({e}); delete {folder} and "
+                          f"train the model again") from e
+    for k, v in stats.items():
+        if k not in expect or not k.endswith(("running_mean", "running_var")) or v.shape != expect[k].shape:
+            raise ConfigError(f"{path}: tensor {k!r} {list(v.shape)} is not a BatchNorm statistic of the model in "
+                              f"{folder / MODEL_JSON}; delete the folder and train the model again")
+    return stats
 
 
 class ModelLibrary:
@@ -189,7 +245,8 @@ class ModelLibrary:
         self.models = dict(sorted(models.items()))
 
     @classmethod
-    def load(cls, path: str | Path) -> "ModelLibrary":
+    def load(cls, path: str | Path, bn_statistics: str = "trained") -> "ModelLibrary":
+        """Every model folder under ``path`` (``bn_statistics``: see :func:`load_model`)."""
         root = Path(path)
         if not root.is_dir():
             raise ConfigError(f"model library {root}: no such folder (train it with thor2-train library_dir={root})")
@@ -197,7 +254,7 @@ class ModelLibrary:
         unchecked = []
         for mj in sorted(root.glob(f"*/*/L*/{MODEL_JSON}")):
             folder = mj.parent
-            lm = load_model(folder, warn_unchecked=False)
+            lm = load_model(folder, bn_statistics, warn_unchecked=False)
             key = (str(lm.info["family"]), str(lm.info["view_set"]), int(lm.info["layers"]))
             models[key] = lm
             if not isinstance(lm.info.get("sha256"), Mapping):

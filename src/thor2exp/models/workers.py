@@ -28,7 +28,7 @@ from typing import Any, Callable, Iterator, Mapping
 from ..interrupt import Interrupted, die_with_parent
 
 __all__ = ["THREAD_VARS", "available_cores", "thread_plan", "child_environment", "init_worker", "WORKER_STATE",
-           "exit_interrupted", "worker_report", "ProgressPump"]
+           "exit_interrupted", "worker_report", "say", "ProgressPump"]
 
 #: Environment variables that size the thread pools of torch (OpenMP) and the BLAS libraries.
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
@@ -115,8 +115,27 @@ def worker_report(group: Any) -> Callable[[int, int], None]:
     return report
 
 
+def write_line(line: str) -> None:
+    """Print one line above the progress bars of this process (``tqdm.write``: the bar is redrawn below it)."""
+    from tqdm.auto import tqdm
+
+    tqdm.write(line)
+
+
+def say(line: str) -> None:
+    """Print one line for the user: in a worker, through the parent (:class:`ProgressPump`), so it does not cut
+    through the parent's progress bar; elsewhere above this process's bars."""
+    q = WORKER_STATE.get("queue")
+    if q is None:
+        write_line(line)
+        return
+    with contextlib.suppress(Exception):
+        q.put(("say", str(line)))
+
+
 class ProgressPump:
-    """A daemon thread in the parent: reads ``(group, done, max)`` from ``progress_queue`` into ``report``."""
+    """A daemon thread in the parent: reads ``(group, done, max)`` from ``progress_queue`` into ``report`` and
+    ``("say", line)`` into :func:`write_line`."""
 
     def __init__(self, progress_queue: Any, report: Callable[[Any, int, int], None]):
         self.q, self.report = progress_queue, report
@@ -133,8 +152,18 @@ class ProgressPump:
             except (EOFError, OSError, ValueError):
                 return
             with contextlib.suppress(Exception):
-                self.report(*item)
+                if item[0] == "say":
+                    write_line(item[1])
+                else:
+                    self.report(*item)
 
     def close(self) -> None:
         self.stop.set()
         self.thread.join(1.0)
+        while True:  # lines the workers sent last
+            try:
+                item = self.q.get_nowait()
+            except (queue_mod.Empty, EOFError, OSError, ValueError):
+                return
+            if item[0] == "say":
+                write_line(item[1])
