@@ -16,7 +16,8 @@ library: ???               # a thor2-train run folder (its train_summary.json na
 cache_dir: ${paths.cache_dir}      # the descriptor cache (shared with thor2-prepare / thor2-train)
 eval:                      # thor2exp.eval.EvalParams
   methods: [thor, m2_only, thor2]   # thor = M1 only; m2_only; thor2 = M1 + M2 fused
-  fusion: final            # final (A17: the more confident of the M1 / M2 decisions, tie M1) | per_set | mean
+  fusion: final            # final (A17: the more confident of the M1 / M2 decisions, tie M1) | per_set | mean |
+                           # product | calibrated | percentile (docs/eval.md "Fusion rules")
   layer_source: view       # view (L from the view facts, THOR) | max (always the largest L)
   strict: false            # true: a missing (family, view set, L) model is an error, not a counted no_model
   seed: 0                  # bootstrap seed
@@ -25,11 +26,14 @@ eval:                      # thor2exp.eval.EvalParams
   mcnemar: [[thor, thor2], [vit, thor2]]  # exact McNemar tests between these method pairs (a pair with a method
                            # that is not evaluated, e.g. vit without vit=, is left out)
   ece_bins: 15
+  classes: library         # library: a dataset object of a class the library lacks is an error naming both
+                           # lists | subset: score the library's classes only (metrics + printout say which)
 rules:                     # THOR's rule codes (spec §6.6), thor2exp.eval.rules.resolve_rules
   mode: auto               # auto (the table if it covers every class, else derived) | table | derive | none
   table: uwis.yaml         # conf/rules/<name> or a path
   variant: compat          # compat (as published, scissors [14]) | corrected (scissors [4])
-  dimensions: procedural   # derive from: procedural (thor2exp.render.procedural) or a YAML class -> [x, y, z]
+  dimensions: library      # derive from: library (the extents the library recorded from its meshes, classes.json),
+                           # procedural (thor2exp.render.procedural) or a YAML class -> [x, y, z] (metres)
   procedural_seed: 0
   tolerance: 0.2           # the 20 % threshold
 expect_weights: null       # null | last | best: require the library's models to have these weights
@@ -45,4 +49,10 @@ progress: false
 vit: null                  # a thor2-vit model folder (model.json) or run folder: adds the method `vit` (the RGB-D ViT
                            # on the crops of the same objects; all methods are then scored on their common objects)
 vit_batch_size: 32         # crops per ViT forward pass
+views_root: null           # the synthetic view library the library was trained on: its validation rows fit the
+                           # calibrated / percentile fusion rules (null: the dataset.root of library='s thor2-train run)
 ablation: thor2            # set by the ablation config (recorded in run_info.json)
+
+hydra:
+  job:
+    name: thor2-eval       # the run's log file: <run folder>/thor2-eval.log

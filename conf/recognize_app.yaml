@@ -15,7 +15,7 @@ rules:                     # THOR's rule codes, as thor2-eval's rules block (tho
   mode: auto               # auto | table | derive | none
   table: uwis.yaml
   variant: compat
-  dimensions: procedural
+  dimensions: library      # the extents the library recorded from its meshes (classes.json)
   procedural_seed: 0
   tolerance: 0.2
 workers: 1                 # describer worker processes (2 on a 2-core robot)
@@ -24,3 +24,7 @@ dataset: {}                # extra UWISReader arguments (classes, intrinsics, de
 images: true               # annotated PNGs (green = correct, red = wrong, yellow = no ground truth, grey = not recognised)
 max_frames: null           # only the first N frames (sorted ids)
 progress: true
+
+hydra:
+  job:
+    name: thor2-recognize  # the run's log file: <run folder>/thor2-recognize.log

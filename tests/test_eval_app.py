@@ -3,6 +3,7 @@ process and as a subprocess, bad input, the LightningModule under trainer.test, 
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -94,10 +95,12 @@ def setup(tmp_path_factory):
             "scenes": scenes, "dims": _dims(base)}
 
 
-def eval_over(s, *extra, library=None):
+def eval_over(s, *extra, library=None, classes="subset"):
+    """thor2-eval's overrides over the fabricated set; its scenes hold a class the library lacks (mug), scored as
+    the subset the library knows unless ``classes="library"`` (the default of the app: an error)."""
     return [f"library={library or s['train_run']}", f"dataset.root={s['scenes']}", f"cache_dir={s['cache']}",
             s["grid"], "scenes_per_condition=1", "eval.bootstrap_resamples=200", f"rules.dimensions={s['dims']}",
-            *extra]
+            f"eval.classes={classes}", *extra]
 
 
 def test_eval_app_outputs_exclusions_and_reuse(setup, tmp_path, capsys):
@@ -113,6 +116,12 @@ def test_eval_app_outputs_exclusions_and_reuse(setup, tmp_path, capsys):
     # 4 frames x 3 objects; every mug is a dataset class the library does not know
     assert c["excluded_by_class"]["unknown_class"] == {"mug": 4}
     assert c["evaluated"] == 8 and c["excluded_by_reason"]["unknown_class"] == 4
+    # eval.classes=subset: the metrics and the printout say which classes were scored and which were not
+    assert doc["classes"] == {"policy": "subset", "library": ["red_box", "blue_slab"], "scored": ["red_box", "blue_slab"],
+                              "dataset": ["red_box", "blue_slab", "mug"], "not_in_library": {"mug": 4}}
+    assert ("classes: SUBSET (eval.classes=subset): scored 2 of the library's 2 classes ['red_box', 'blue_slab']; "
+            "dataset objects of classes the library lacks, not scored: {'mug': 4}") in out
+    assert f"rule codes: derived from the class extents in {setup['dims']} (0.2 tolerance" in out
     for m in doc["methods"].values():
         assert np.array(m["confusion"]).sum() == c["evaluated"]
         assert set(m["accuracy"]) >= {"All", "environment,occlusion", "environment"}
@@ -200,6 +209,83 @@ def test_missing_model_counted_or_strict_error(setup, tmp_path):
     assert "no_model" not in s["excluded"]
 
 
+def test_a_dataset_class_the_library_lacks_is_an_error_naming_both_lists(setup, tmp_path):
+    from thor2exp.eval.app import run_eval
+
+    # declared in dataset.yaml (generated scenes): refused before any descriptor is computed
+    cache = tmp_path / "cache"
+    shutil.copytree(setup["cache"] / "colornet", cache / "colornet")
+    with pytest.raises(ConfigError, match=r"the library lacks \['mug'\] \(dataset .*: \['red_box', 'blue_slab', "
+                                          r"'mug'\]; library: \['red_box', 'blue_slab'\]\).*eval.classes=subset"):
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"cache_dir={cache}", classes="library")), tmp_path / "r")
+    assert not any(p.name != "colornet" for p in cache.iterdir())  # nothing computed
+    # a dataset without a class file (real UW-IS): its objects tell, after the descriptors
+    real = make_scenes(tmp_path / "real", videos=(41,), frames=1)
+    (real / "dataset.yaml").write_text(yaml.safe_dump({"intrinsics": K.to_dict()}))
+    with pytest.raises(ConfigError, match=r"1 object\(s\) of class\(es\) the library lacks \{'mug': 1\} \(dataset "
+                                          r"classes \['blue_slab', 'mug', 'red_box'\]; library: \['red_box', 'blue_slab'\]"):
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"dataset.root={real}", f"cache_dir={cache}",
+                                                   classes="library")), tmp_path / "r2")
+    # the same check on the prepared entry alone (thor2-run makes it right after preparing, before training)
+    from thor2exp.eval.app import check_prepared_classes
+
+    (entry,) = [p for p in (cache / "frames").iterdir() if not p.name.startswith(".")]
+    with pytest.raises(ConfigError, match=r"1 object\(s\) of class\(es\) the library lacks \{'mug': 1\}"):
+        check_prepared_classes(entry, ("red_box", "blue_slab"), None, "library")
+    info = check_prepared_classes(entry, ("red_box", "blue_slab"), None, "subset")
+    assert info["not_in_library"] == {"mug": 1} and info["dataset"] == ["blue_slab", "mug", "red_box"]
+    # an explicit dataset class list is checked the same way; aliases map a dataset name onto a library class
+    with pytest.raises(ConfigError, match=r"the library lacks \['mug'\]"):
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"dataset.root={real}", "dataset.classes=[red_box,mug]",
+                                                   classes="library")), tmp_path / "r3")
+    s = run_eval(compose_cfg("eval_app", eval_over(setup, f"dataset.root={real}", "+dataset.aliases.mug=blue_slab",
+                                                   "figures=false", classes="library")), tmp_path / "r4")
+    assert s["evaluated"] == 3 and "unknown_class" not in s["excluded"]
+    assert s["classes"]["policy"] == "library" and s["classes"]["not_in_library"] == {}
+    with pytest.raises(ConfigError, match=r"eval.classes='some': choose one of \['library', 'subset'\]"):
+        run_eval(compose_cfg("eval_app", eval_over(setup, classes="some")), tmp_path / "r5")
+
+
+def test_rule_codes_come_from_the_library_by_default(setup, tmp_path, capsys):
+    """rules.dimensions=library (the default): the extents thor2-train copied from the view library into
+    classes.json; a library without them is an error saying how to add them, and a rerun of thor2-train adds them
+    without retraining."""
+    from thor2exp.eval.app import run_eval
+    from thor2exp.models.app import run_train
+
+    over = [x for x in eval_over(setup, "figures=false") if not x.startswith("rules.dimensions=")]
+    classes = json.loads((setup["lib"] / "classes.json").read_text())
+    assert classes["class_names"] == ["red_box", "blue_slab"] and classes["extent_m"] == {}  # fabricated views: none
+    with pytest.raises(ConfigError, match=r"rules.dimensions=library: the model library records no extent for "
+                                          r"class\(es\) \['red_box', 'blue_slab'\] \(.*classes.json\).*thor2-train"):
+        run_eval(compose_cfg("eval_app", over), tmp_path / "r")
+    # the view library records the boxes' extents (as thor2-render does); thor2-train over the finished library
+    views, lib, cache = tmp_path / "views", tmp_path / "lib", tmp_path / "cache"
+    shutil.copytree(setup["base"] / "views", views)
+    shutil.copytree(setup["lib"], lib)
+    shutil.copytree(setup["cache"], cache)
+    doc = json.loads((views / "library.json").read_text())
+    extents = {"red_box": [0.12, 0.08, 0.06], "blue_slab": [0.12, 0.12, 0.04]}
+    for o in doc["objects"]:
+        o["extent_m"] = extents[o["name"]]
+    (views / "library.json").write_text(json.dumps(doc))
+    s = run_train(compose_cfg("train_app", [f"dataset.root={views}", f"cache_dir={cache}", f"library_dir={lib}",
+                                            setup["grid"], "progress=false", "train.epochs=2", "batch_size=16"]),
+                  tmp_path / "train")
+    assert s["trained"] == []  # nothing retrained
+    assert json.loads((lib / "classes.json").read_text())["extent_m"] == extents
+    capsys.readouterr()
+    res = run_eval(compose_cfg("eval_app", [x if not x.startswith(("library=", "cache_dir=")) else x for x in over]
+                               + [f"library={lib}", f"cache_dir={cache}"]), tmp_path / "r2")
+    out = capsys.readouterr().out
+    assert res["rules"] == f"derived:{lib / 'classes.json'}:tolerance=0.2"
+    # the same codes as the hand-written dimensions file of the other tests
+    assert f"rule codes: derived from the class extents in {lib / 'classes.json'} (0.2 tolerance, spec §6.6): " \
+           f"red_box [4], blue_slab [12, 22, 32]" in out
+    m = json.loads((tmp_path / "r2" / "metrics.json").read_text())
+    assert m["settings"]["rules"]["codes"] == {"blue_slab": [12, 22, 32], "red_box": [4]}
+
+
 def test_key_mismatch_and_empty_dataset(setup, tmp_path):
     from thor2exp.eval.app import run_eval
 
@@ -212,6 +298,64 @@ def test_key_mismatch_and_empty_dataset(setup, tmp_path):
     assert not (tmp_path / "r2" / "metrics.json").exists()
     with pytest.raises(ConfigError, match="no such folder"):
         run_eval(compose_cfg("eval_app", eval_over(setup, library=str(tmp_path / "nope"))), tmp_path / "r3")
+
+
+def test_fitted_fusion_fits_on_the_librarys_validation_rows_only(setup, tmp_path):
+    """fusion_calibrated / fusion_percentile: the fit comes from the library's own validation rows (views_root from
+    the train run folder, or given), is cached once per library and recorded in metrics.json; with the scenes'
+    ground truth swapped (red_box <-> blue_slab) a fresh fit and every decision are unchanged."""
+    from thor2exp.eval.app import run_eval
+    from thor2exp.models.library import ModelLibrary
+
+    fit_dir = setup["cache"] / "fusion_fit"
+    shutil.rmtree(fit_dir, ignore_errors=True)
+    views = setup["base"] / "views"
+    swapped = make_scenes(tmp_path / "swapped", objects=tuple((("blue_slab", "red_box", "mug")[i],) + o[1:]
+                                                            for i, o in enumerate(OBJECTS)))
+
+    def run(name, folder, *extra, library=None):
+        run_eval(compose_cfg("eval_app", eval_over(setup, f"ablation={name}", "figures=false", *extra,
+                                                   library=library)), tmp_path / folder)
+        with open(tmp_path / folder / "predictions.csv", newline="") as fh:
+            rows = [r for r in csv.DictReader(fh) if r["status"] == "evaluated"]
+        return json.loads((tmp_path / folder / "metrics.json").read_text()), rows
+
+    doc, rows_a = run("fusion_calibrated", "a")
+    fit = doc["fusion"]["fit"]
+    assert doc["settings"]["fusion"] == "calibrated" and set(fit["temperature"]) == {"m1", "m2"}
+    assert not fit["reused"] and fit["views_root"] == str(views)
+    lib = ModelLibrary.load(setup["lib"])
+    n_val = {(f, vs): json.loads((setup["lib"] / f / vs / "L1" / "model.json").read_text())["samples"]["val"]
+             for f, vs, _ in lib}
+    for f in ("m1", "m2"):  # every model of the family predicted its set's validation rows
+        assert fit["families"][f]["n"] == sum(n * sum(1 for k in lib if k[:2] == (f, vs))
+                                              for (g, vs), n in n_val.items() if g == f)
+        assert fit["validation_confidence"][f]["n"] == fit["families"][f]["n"]
+    assert [p.name for p in fit_dir.iterdir()] == [fit["key"]]
+    # another rule on the same library reuses the fit
+    doc_b, rows_b = run("fusion_percentile", "b")
+    assert doc_b["fusion"]["fit"]["reused"] and doc_b["fusion"]["fit"]["key"] == fit["key"]
+    # the ground truth of the scenes swapped: a fresh fit (library folder + views_root) is the same, and so is
+    # every decision
+    shutil.rmtree(fit_dir)
+    doc_s, rows_as = run("fusion_calibrated", "a_swapped", f"dataset.root={swapped}", f"views_root={views}",
+                         library=str(setup["lib"]))
+    assert not doc_s["fusion"]["fit"]["reused"] and doc_s["fusion"]["fit"]["temperature"] == fit["temperature"]
+    _, rows_bs = run("fusion_percentile", "b_swapped", f"dataset.root={swapped}")
+    for rows, rows_s in ((rows_a, rows_as), (rows_b, rows_bs)):
+        assert [r["true_class"] for r in rows] != [r["true_class"] for r in rows_s]
+        for col in ("thor2_label", "thor2_prob", "thor2_decided_by", "m1_label", "m2_label"):
+            assert [r[col] for r in rows] == [r[col] for r in rows_s], col
+    # a library folder records no view library: the fitted rules then need views_root
+    with pytest.raises(ConfigError, match="views_root="):
+        run("fusion_calibrated", "no_views", library=str(setup["lib"]))
+    # a view library the models were not trained on is refused
+    other = tmp_path / "other_views"
+    make_synthetic_library(other, objects=(("red_box", (0.06, 0.04, 0.03), (200, 30, 30)),
+                                           ("blue_slab", (0.06, 0.06, 0.02), (40, 60, 210))),
+                           azimuths=tuple(range(0, 360, 90)), polars=(40, 90, 140), size=(100, 75))
+    with pytest.raises(ConfigError, match="(trained on the descriptor cache entry|cannot be used)"):
+        run("fusion_calibrated", "other", f"views_root={other}")
 
 
 def test_lightning_test_loop(setup):
@@ -247,6 +391,23 @@ def test_lightning_test_loop(setup):
                           pred.max_layers)
     for m in res.methods:
         np.testing.assert_array_equal(res.methods[m].label, ref.methods[m].label)
+    # thor2-eval's Trainer-free loop (thor2exp.eval.module.predict) decides exactly as trainer.predict does
+    from thor2exp.eval.module import predict
+
+    dm.setup("predict")
+    runs = []
+    for use_trainer in (True, False):
+        m2 = EvalModule(pred, objects_from_records(dm.records), EvalParams(bootstrap_resamples=100), possible,
+                        pred.max_layers)
+        if use_trainer:
+            trainer.predict(m2, dataloaders=dm.predict_dataloader(), return_predictions=False)
+            runs.append(m2.result)
+        else:
+            runs.append(predict(m2, dm.predict_dataloader()))
+    assert runs[0].metrics == runs[1].metrics
+    for m in runs[0].methods:
+        np.testing.assert_array_equal(runs[0].methods[m].label, runs[1].methods[m].label)
+        np.testing.assert_array_equal(runs[0].methods[m].prob, runs[1].methods[m].prob)
 
 
 def _dims(base: Path) -> Path:
@@ -264,14 +425,26 @@ def test_subprocess_cli(setup, vit_run, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "accuracy (%)" in proc.stdout and "thor2" in proc.stdout
     assert "note vit:" in proc.stdout and "McNemar vit_vs_thor2" in proc.stdout
+    # it trains nothing: none of Lightning's Trainer lines (GPU / TPU available, tips, deprecations), no INFO records
+    out = proc.stdout + proc.stderr
+    for noise in ("GPU available", "TPU available", "litlogger", "LeafSpec", "[INFO]", "Trainer"):
+        assert noise not in out, (noise, out[-3000:])
     runs = list((tmp_path / "out" / "eval_app").glob("*/metrics.json"))
     assert len(runs) == 1
+    assert (runs[0].parent / "thor2-eval.log").is_file()  # the log is named after the app (hydra.job.name)
     doc = json.loads(runs[0].read_text())
     assert doc["settings"]["fusion"] == "per_set" and "vit" in doc["methods"]
     bad = subprocess.run([sys.executable, "-c", "from thor2exp.cli import evaluate; evaluate()",
                           *eval_over(setup, "eval.fusoin=mean")], capture_output=True, text=True, env=env, cwd=ROOT,
                          timeout=120)
-    assert bad.returncode != 0 and "fusoin" in bad.stderr
+    assert bad.returncode == 2 and "fusoin" in bad.stderr and "Traceback" not in bad.stderr
+    # the default eval.classes=library: a dataset class the library lacks is one line and exit 2
+    lacks = subprocess.run([sys.executable, "-c", "from thor2exp.cli import evaluate; evaluate()",
+                            *eval_over(setup, classes="library")], capture_output=True, text=True, env=env, cwd=ROOT,
+                           timeout=120)
+    assert lacks.returncode == 2, lacks.stderr[-2000:]
+    assert ("thor2-eval: config error: the dataset's classes are not the library's: the library lacks ['mug']"
+            in lacks.stderr.splitlines()[-2])
 
 
 @pytest.mark.parametrize("name", ABLATIONS)
@@ -302,15 +475,20 @@ def test_every_ablation_composes(name):
               "m2_only": lambda: cfg["eval"]["methods"] == ["m2_only"],
               "fusion_per_set": lambda: cfg["eval"]["fusion"] == "per_set",
               "fusion_mean": lambda: cfg["eval"]["fusion"] == "mean",
+              "fusion_product": lambda: cfg["eval"]["fusion"] == "product",
+              "fusion_calibrated": lambda: cfg["eval"]["fusion"] == "calibrated",
+              "fusion_percentile": lambda: cfg["eval"]["fusion"] == "percentile",
               "no_rule_codes": lambda: cfg["rules"]["mode"] == "none",
               "best_checkpoint": lambda: cfg["expect_weights"] == "best",
+              "bn_recalibration": lambda: cfg["bn_statistics"] == "recalibrated",
               "thor2": lambda: cfg["eval"]["fusion"] == "final" and len(cfg["eval"]["methods"]) == 3}
     assert expect[name]()
     assert set(expect) == set(ABLATIONS)
 
 
 #: ablations that change only the evaluation (or test-time descriptors): they run with the library of ``setup``
-EVAL_ONLY = ("thor", "m2_only", "thor2", "fusion_per_set", "fusion_mean", "no_rule_codes", "no_object_unity")
+EVAL_ONLY = ("thor", "m2_only", "thor2", "fusion_per_set", "fusion_mean", "fusion_product", "fusion_calibrated",
+             "fusion_percentile", "no_rule_codes", "no_object_unity", "bn_recalibration")
 #: the others need a library trained with their settings; the default suite trains one for these two (the
 #: colour-network ablations build real 16 / 64-level networks: slow)
 OWN_LIBRARY_FAST = ("tops2_no_delta", "best_checkpoint")
@@ -357,6 +535,8 @@ def test_ablation_runs_through_the_evaluation(setup, tmp_path, name):
     s, doc = _run_ablation(setup, name, tmp_path)
     methods = {"thor": ["thor"], "m2_only": ["m2_only"]}.get(name, ["thor", "m2_only", "thor2"])
     assert sorted(doc["methods"]) == sorted(methods)
+    if name == "bn_recalibration":  # the same library, its recorded recalibrated BatchNorm statistics
+        assert doc["bn_statistics"] == "recalibrated"
     if name == "no_object_unity":  # new test descriptors (a new cache entry), the library's key still fits
         meta = json.loads((Path(s["cache"]) / "meta.json").read_text())
         assert meta["config"]["describe"]["view"]["occlusion_flip"] is False
@@ -402,3 +582,31 @@ def test_multirun_ablations_and_sigint(setup, tmp_path):
         assert len(list((tmp_path / "o2").rglob("metrics.json"))) == 1
     else:
         assert not list((tmp_path / "o2").rglob("metrics.json")) and not list((tmp_path / "o2").rglob("*.tmp*"))
+
+
+def test_fusion_study_of_a_thor2_eval_sweep_as_subprocesses(setup, tmp_path):
+    """The fusion study (issue 22; its other tests: tests/test_fusion_study.py): thor2-eval -m over three rules on
+    the fixture's library, then thor2-fusion-study on the sweep folder: the replicate is the library, the table has
+    the three rules, and its numbers are the evaluations' own."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
+    sweep = tmp_path / "sweep"
+    p = subprocess.run([sys.executable, "-c", "from thor2exp.cli import evaluate; evaluate()", "-m",
+                        *eval_over(setup, "figures=false"), "ablation=thor2,fusion_product,fusion_calibrated",
+                        f"hydra.sweep.dir={sweep}"], env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    q = subprocess.run([sys.executable, "-c", "from thor2exp.cli import fusion_study; fusion_study()", str(sweep),
+                        "--require-reused"], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert q.returncode == 0, q.stderr[-3000:]
+    assert "1 replicate(s) (library " in q.stdout and "8 objects each" in q.stdout
+    for lab in ("max (paper)", "product", "calibrated", "THOR (M1 only)", "M2 only", "oracle (either right)"):
+        assert f"| {lab} |" in q.stdout
+    assert "| percentile |" not in q.stdout and "validation fit: m1 T = " in q.stdout
+    rows = list(csv.DictReader((sweep / "fusion_study.csv").read_text().splitlines()))
+    paper = {r["column"]: r for r in rows if r["row"] == "THOR2 max (paper)" and r["replicate"] == "mean"}
+    doc = json.loads((sweep / "0" / "metrics.json").read_text())  # job 0: ablation thor2
+    assert doc["settings"]["fusion"] == "final"
+    assert float(paper["All"]["accuracy"]) == pytest.approx(doc["methods"]["thor2"]["accuracy"]["All"]["All"]
+                                                            ["accuracy"])
+    oracle = {r["column"]: r for r in rows if r["row"] == "oracle (either right)" and r["replicate"] == "mean"}
+    assert float(oracle["All"]["accuracy"]) == pytest.approx(doc["fusion"]["oracle"]["All"]["All"]["accuracy"])

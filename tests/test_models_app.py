@@ -638,7 +638,7 @@ def test_full_disk_as_a_subprocess_one_line_exit_2(lib, tmp_path):
                        text=True, timeout=300)
     ckpt = tmp_path / "library" / "m1" / "top" / "_work" / "L1" / "last.ckpt"
     first = [ln for ln in p.stderr.splitlines() if ln.startswith("thor2-train:")]
-    assert p.returncode == 2 and first[0] == (f"thor2-train: error: disk full while writing {ckpt}: free space or "
+    assert p.returncode == 2 and first[0] == (f"thor2-train: disk full while writing {ckpt}: free space or "
                                               f"point library_dir elsewhere"), p.stderr[-3000:]
     assert "Traceback" not in p.stderr and not list((tmp_path / "library").rglob("*tmp*"))
 

@@ -27,7 +27,8 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
-from .errors import Thor2Error
+from .errors import DiskFullError, Thor2Error
+from .runinfo import atomic_write_bytes
 from .runinfo import atomic_write_text
 
 __all__ = ["IncomparableRuns", "Table", "collect", "build_table", "pooled_intervals", "write_table", "main"]
@@ -153,21 +154,30 @@ def build_table(runs: Sequence[Run]) -> Table:
             [c for c in columns if c.startswith("shape:")]
     all_seeds = sorted({int(r.seed) for r in done})
     abl_order = sorted(by_abl, key=lambda a: (a not in _METHOD_ABLATIONS, a))
+    # an ablation's row that equals the plain row of its method seed by seed in every column (THOR and the ViT
+    # under a fusion ablation, which changes only THOR2) is not repeated; the footer names the folded rows
+    plain = {m: a for (m, a) in cells if a in _METHOD_ABLATIONS}
+    folded = [(m, a) for (m, a) in cells if a not in _METHOD_ABLATIONS and m in plain
+              and cells[(m, a)] == cells[(m, plain[m])]]
     rows = []
+    row_keys = []
     for abl in abl_order:
         for method in sorted({m for (m, a) in cells if a == abl},
                              key=lambda m: (_METHOD_ORDER.index(m) if m in _METHOD_ORDER else 99, m)):
+            if (method, abl) in folded:
+                continue
             c = cells[(method, abl)]
             rows.append((_row_label(method, abl), tuple(_mean_std(list(c.get(col, {}).values())) for col in order)))
+            row_keys.append((method, abl))
             have = set(c.get("All", {}))
             missing = [s for s in all_seeds if s not in have]
             if missing:
                 footer.append(f"{_row_label(method, abl)}: seed(s) {missing} missing (mean over {sorted(have)} only)")
+    if folded:
+        footer.append("rows equal seed by seed to the plain row of their method, not repeated: "
+                      + ", ".join(_row_label(m, a) for m, a in sorted(folded, key=lambda ma: (ma[1], ma[0]))))
     # the runs' own warnings (e.g. that the ViT row is a tiny ViT, not the paper's ViT-B/16), once each
     footer += [f"note {n}" for n in sorted({str(n) for r in done for n in (r.summary.get("notes") or [])})]
-    row_keys = [(method, abl) for abl in abl_order
-                for method in sorted({m for (m, a) in cells if a == abl},
-                                     key=lambda m: (_METHOD_ORDER.index(m) if m in _METHOD_ORDER else 99, m))]
     intervals, notes = pooled_intervals(done, row_keys, order, resamples=POOLED_RESAMPLES, seed=POOLED_SEED)
     footer += notes
     footer += _convergence_notes(done)
@@ -618,11 +628,10 @@ def plot_bars(t: Table, path: Path) -> Path:
     ax.set_title(f"{t.experiment}: mean ± std over seeds {list(t.seeds)}", fontsize=10)
     ax.legend(fontsize=7, ncol=min(4, len(cols)))
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
     plt.close(fig)
-    tmp.replace(path)
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 
@@ -649,6 +658,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         table = build_table(collect(a.sweep_dir))
         paths = write_table(table, a.out or a.sweep_dir, plot=not a.no_plot)
     except Thor2Error as e:
+        if isinstance(e, DiskFullError) and e.key is None:
+            e = DiskFullError(e.path, "--out")  # where the tables go (SWEEP_DIR by default)
         print(f"thor2-aggregate: {e}", file=sys.stderr)
         return 2
     print(to_markdown(table), end="")

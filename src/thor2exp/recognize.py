@@ -41,7 +41,8 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from .camera import Intrinsics
-from .errors import ConfigError, Thor2Error
+from .errors import ConfigError, Thor2Error, disk_full_as_error
+from .runinfo import atomic_write_text
 
 __all__ = ["Recognition", "Recognizer", "bundle_library", "DESCRIBE_JSON", "STAGES"]
 
@@ -160,14 +161,15 @@ def bundle_library(library_dir: str | Path) -> Path:
     fams = tuple(sorted({k[0] for k in lib}))
     desc, _ = _describe_json(lib, fams)
     root = Path(lib.root)
-    (root / DESCRIBE_JSON).write_text(json.dumps(desc, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(root / DESCRIBE_JSON, json.dumps(desc, indent=2, sort_keys=True) + "\n")
     if "m2" in fams:
         _, ck, _ = library_keys(lib, "m2")
         if ck:
             src = _colornet_path(lib, ck, None)
             dst = root / "colornet" / ck
             if src.resolve() != dst.resolve():
-                shutil.copytree(src, dst, dirs_exist_ok=True)
+                with disk_full_as_error(dst):
+                    shutil.copytree(src, dst, dirs_exist_ok=True)
     return root
 
 
@@ -214,11 +216,17 @@ class Recognizer:
         from .data.datamodules import describe_params
         from .describer import FrameDescriber
         from .eval.evaluate import EvalParams
-        from .eval.library import LibraryPredictor, descriptor_key_of, library_keys, resolve_library_dir
+        from .eval.library import (LibraryPredictor, descriptor_key_of, library_dimensions, library_keys,
+                                   resolve_library_dir)
         from .eval.rules import resolve_rules
         from .models.library import ModelLibrary
 
         params = EvalParams(methods=(method,), fusion=fusion, layer_source=layer_source)
+        from .eval.decision import FITTED_FUSIONS
+
+        if method == "thor2" and fusion in FITTED_FUSIONS:
+            raise ConfigError(f"fusion={fusion!r} needs the library's validation fit, which thor2-eval computes "
+                              f"(docs/eval.md); the recogniser supports fusion final, per_set, mean, product")
         if backend not in ("torch", "onnx"):
             raise ConfigError(f"backend={backend!r}: torch or onnx")
         if torch_threads is not None:
@@ -253,7 +261,8 @@ class Recognizer:
                 if palette.key != ck:
                     raise ConfigError(f"the colour network at {palette.key} is not the library's {ck}")
         dparams = describe_params(desc)
-        possible, _ = resolve_rules(rules, predictor.class_names)
+        possible, _ = resolve_rules(rules, predictor.class_names,
+                                    **library_dimensions(lib.root, tuple(predictor.class_names)))
         describer = FrameDescriber(dparams, palette, workers=workers, start_method=start_method)
         return cls(describer, predictor, params, possible)
 

@@ -3,12 +3,13 @@
 Each batch (``index``, ``tops``, ``tops2`` = X_Lmax rows) fills the per-set softmax of its objects
 (:func:`thor2exp.eval.evaluate.predict_batch`); at the end of the epoch the decision runs once over every object
 (:func:`finish_evaluation`) and the result is :attr:`EvalModule.result`. ``trainer.test`` also logs
-``test/acc/<method>`` (the All accuracy).
+``test/acc/<method>`` (the All accuracy). :func:`predict` runs the same hooks without a Trainer (``thor2-eval``
+trains nothing, so it has no use for the Trainer's device set-up and its console lines).
 """
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 import lightning as L
 import numpy as np
@@ -17,8 +18,9 @@ from ..errors import ConfigError
 from .decision import Predictor
 from .evaluate import (EvalParams, EvalPlan, EvalResult, ExternalMethod, ObjectInfo, finish_evaluation,
                        plan_evaluation, predict_batch)
+from .fusion import FusionFit
 
-__all__ = ["EvalModule", "objects_from_records", "FEATURE_KEYS"]
+__all__ = ["EvalModule", "objects_from_records", "predict", "FEATURE_KEYS"]
 
 #: family -> the EvalDataset batch key holding its X_Lmax
 FEATURE_KEYS = {"m1": "tops", "m2": "tops2"}
@@ -39,13 +41,15 @@ class EvalModule(L.LightningModule):
     ``objects``: ObjectInfo per dataset row; ``possible``: the rule matrix (None = confidence only);
     ``extra_excluded``: reason -> count excluded before (the cache's skips); ``rule_info``: for metrics.json;
     ``external``: methods decided outside the descriptor path (:class:`~thor2exp.eval.evaluate.ExternalMethod`,
-    the ViT), per object."""
+    the ViT), per object; ``fit``: the library's validation fit for the fitted fusion rules."""
 
     def __init__(self, predictor: Predictor, objects, params: EvalParams, possible: np.ndarray | None,
                  max_layers: int, extra_excluded: Mapping[str, int] | None = None,
-                 rule_info: Mapping[str, Any] | None = None, external: Mapping[str, ExternalMethod] | None = None):
+                 rule_info: Mapping[str, Any] | None = None, external: Mapping[str, ExternalMethod] | None = None,
+                 fit: FusionFit | None = None):
         super().__init__()
         self.predictor, self.params, self.possible = predictor, params, possible
+        self.fit = fit
         self.external = dict(external or {})
         self.extra_excluded, self.rule_info = dict(extra_excluded or {}), rule_info
         self.objects = list(objects)
@@ -86,11 +90,11 @@ class EvalModule(L.LightningModule):
 
     def on_predict_epoch_end(self) -> None:
         self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info,
-                                        self.external)
+                                        self.external, self.fit)
 
     def on_test_epoch_end(self) -> None:
         self.result = finish_evaluation(self.plan, self.params, self.possible, self.extra_excluded, self.rule_info,
-                                        self.external)
+                                        self.external, self.fit)
         for m, d in self.result.metrics["methods"].items():
             a = d["accuracy"]["All"]["All"]["accuracy"]
             if a is not None and a == a:
@@ -98,3 +102,20 @@ class EvalModule(L.LightningModule):
 
     def configure_optimizers(self):  # evaluation only
         return None
+
+
+def predict(module: EvalModule, batches: Iterable[Mapping[str, Any]], progress: bool = False) -> EvalResult:
+    """What ``trainer.predict(module, batches)`` does for an :class:`EvalModule`, on the CPU without a Trainer:
+    the predict hooks in order under ``torch.inference_mode``; returns :attr:`EvalModule.result`. An interruption
+    (Ctrl-C, :class:`~thor2exp.interrupt.Interrupted`) propagates before anything is decided."""
+    import torch
+    from tqdm.auto import tqdm
+
+    module.eval()
+    with torch.inference_mode():
+        module.on_predict_epoch_start()
+        for i, batch in enumerate(tqdm(batches, desc="decide", unit="batch", disable=not progress)):
+            module.predict_step(batch, i)
+        module.on_predict_epoch_end()
+    assert module.result is not None
+    return module.result

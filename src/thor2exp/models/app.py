@@ -35,14 +35,14 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from ..config import to_plain
-from ..errors import ConfigError, DiskFullError, Thor2Error, is_disk_full, require_keys
+from ..errors import ConfigError, Thor2Error, require_keys
 from ..interrupt import Interrupted
 from ..runinfo import atomic_write_text, git_commit, write_run_info
 from .checkpoint import AtomicCheckpointIO, checkpoint_epoch, epoch_checkpoint, group_lock, remove_stale_temps
 from .console import ModelsBar, epoch_progress, quiet_lightning
 from .curves import convergence_table, format_not_converged, plot_learning_curves
-from .data import FAMILIES, LibraryData, library_data, with_nonfinite_count
-from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model
+from .data import FAMILIES, LibraryData, library_data, view_library_extents, with_nonfinite_count
+from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model, write_classes_json
 from .mlp import MLPParams
 from .recipe import RECIPE_CKPT_KEY, model_recipe, recipe_diff, recipe_key
 from .training import LibraryModule, TrainParams
@@ -216,6 +216,9 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
     resume = ckpt.is_file()
     if resume:
         _check_resume(ckpt, hparams, recipe, work)
+    if int(c.get("num_workers", 0)) == 0:  # X_Lmax in memory when small (speed only: the same values)
+        data.datamodule.train_set.preload()
+        data.datamodule.val_set.preload()
     L.seed_everything(seed, workers=True, verbose=False)
     module = LibraryModule(**hparams)
     data.datamodule.load_state_dict({})  # the loader's shuffle starts from the seed, unless the checkpoint restores it
@@ -275,7 +278,8 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
             save_model(model_dir(lib_dir, family, view_set, v), module.final_state(v), info,
                        bn_recalibrated=bn_stats)
             out.append({"family": family, "view_set": view_set, "layers": v, "metrics": final,
-                        "convergence": conv, "history": module.history[i]})
+                        "convergence": conv, "history": module.history[i], "unit": name,
+                        "unit_steps": int(trainer.global_step), "unit_seconds": round(seconds, 3)})
         say(_group_line(family, view_set, name, out[-len(layers):], seconds, int(trainer.global_step),
                         conv_seconds))  # above the models bar (from a worker: through the parent)
         ckpt.unlink(missing_ok=True)
@@ -444,27 +448,6 @@ def _stop_report(work: Sequence[tuple[LibraryData, list[int]]], lib_dir: Path, e
     return "; ".join(parts)
 
 
-def _names_a_full_disk(fn):
-    """``run_train`` raises :class:`DiskFullError` (naming the file and the key to change) where a write ran
-    out of space, instead of the bare ``OSError``."""
-    import functools
-
-    @functools.wraps(fn)
-    def wrapper(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
-        try:
-            return fn(cfg, run_dir)
-        except OSError as e:
-            if not is_disk_full(e):
-                raise
-            path = Path(e.filename) if getattr(e, "filename", None) else Path(run_dir)
-            lib = Path(str((to_plain(cfg) or {}).get("library_dir") or "")).resolve()
-            key = "library_dir" if lib in path.resolve().parents or path.resolve() == lib else "paths.output_root"
-            raise DiskFullError(path, key) from e
-
-    return wrapper
-
-
-@_names_a_full_disk
 def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     """Train (or skip / resume) every model of ``family`` × ``view_set`` × l; return and write the summary."""
     t0 = time.perf_counter()
@@ -518,6 +501,8 @@ def run_train(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
                     if _finished(model_dir(lib_dir, family, view_set, v), data, seed, model_recipe(data, v, c))]
             todo = [v for v in want if v not in done]
             jobs.append((with_nonfinite_count(data) if todo else data, want, todo))
+    if rank == 0 and jobs:  # the class list and the meshes' extents (rule codes without a user file, docs/eval.md)
+        write_classes_json(lib_dir, jobs[0][0].class_names, view_library_extents(dataset["root"]), dataset["root"])
     n_todo = sum(len(t) for _, _, t in jobs)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     work = _plan(jobs, bool(c.get("group", True)), n_jobs if world == 1 else 1)

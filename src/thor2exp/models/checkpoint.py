@@ -69,10 +69,21 @@ def write_atomically(path: str | Path, write: Callable[[BinaryIO], Any], key: st
         stop = _stop_in_chain(e)
         if stop is not None and stop is not e:  # a signal's Interrupted inside torch.save comes out as RuntimeError
             raise stop
-        if isinstance(e, Exception) and is_disk_full(e):
+        if isinstance(e, Exception) and _disk_full_in_chain(e):
             raise DiskFullError(path, key) from e
         raise
     return path
+
+
+def _disk_full_in_chain(exc: BaseException) -> bool:
+    """:func:`~thor2exp.errors.is_disk_full` of ``exc`` or of an exception it arose from (``torch.save`` turns the
+    file's ``OSError(ENOSPC)`` into a ``RuntimeError``)."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if is_disk_full(exc):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
 
 
 def _stop_in_chain(exc: BaseException) -> BaseException | None:

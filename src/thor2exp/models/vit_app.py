@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from ..config import to_plain
-from ..errors import ConfigError, DiskFullError, is_disk_full, require_keys
+from ..errors import ConfigError, require_keys
 from ..interrupt import Interrupted
 from ..runinfo import atomic_write_bytes, atomic_write_text, git_commit, write_run_info
 from .checkpoint import AtomicCheckpointIO, checkpoint_epoch
@@ -289,12 +289,8 @@ def run_vit(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
             from .library import sha256_hex
 
             blob = save({k: v.detach().cpu().contiguous() for k, v in vit.state_dict().items()})
-            try:  # same mode as model.json (0666 minus the umask); no temporary file left on a failure
-                atomic_write_bytes(out_dir / MODEL_FILE, blob)
-            except OSError as e:
-                if is_disk_full(e):
-                    raise DiskFullError(out_dir / MODEL_FILE, "output_root") from e
-                raise
+            # same mode as model.json (0666 minus the umask); a full disk: DiskFullError, no temporary file left
+            atomic_write_bytes(out_dir / MODEL_FILE, blob)
             meta = {"format": "thor2exp.vit", "version": 1, "hparams": hparams, "model": model_cfg.to_dict(),
                     "sha256": {MODEL_FILE: sha256_hex(blob)},
                     "n_classes": dm.n_classes, "class_names": list(dm.class_names), "crops": dm.crops.to_dict(),
