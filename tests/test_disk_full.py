@@ -320,8 +320,10 @@ UNGUARDED_OK = {
     ("color/network.py", "save"): "get_or_build calls ColorNetwork.save, which guards itself",
     ("describer.py", "fdopen"): "the RAM file of a shipped frame: a full /dev/shm falls back to pickling the frame",
     ("recognize_app.py", "open"): "predictions.jsonl is appended by append_line, which guards each line",
-    ("models/library.py", "save_file"): "thor2-train's model folders (issue 21's training part)",
-    ("models/vit_app.py", "save_file"): "thor2-vit's model folders (issue 21's training part)",
+    ("models/library.py", "save"): "safetensors into bytes, then atomic_write_bytes (model folders)",
+    ("models/vit_app.py", "save"): "safetensors into bytes, then atomic_write_bytes (the ViT's model folder)",
+    ("models/checkpoint.py", "open"): "write_atomically: removes its temporary file, raises DiskFullError (tested)",
+    ("models/checkpoint.py", "save"): "torch.save into write_atomically's temporary file",
 }
 WRITE_CALLS = {"write_text", "write_bytes", "save", "savez", "savez_compressed", "savefig", "tofile", "save_file",
                "imwrite", "copytree", "dump"}

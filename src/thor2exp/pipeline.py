@@ -205,7 +205,7 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
 
     ts = dict(c["train_stage"])
     render_cfg = c.get("render") or {}
-    lib_key = stable_hash("library-v1", render_cfg.get("objects"), render_cfg.get("views"),
+    lib_key = stable_hash("library-v2", render_cfg.get("objects"), render_cfg.get("views"),
                           _training_descriptor(c.get("descriptor")),
                           c.get("colornet"), c.get("model"), c.get("train"), c.get("split"),
                           {k: ts[k] for k in ("family", "view_set", "layers", "batch_size")}, length=12)
