@@ -70,7 +70,7 @@ def _frame(root: Path, rng: np.random.Generator):
 def _crop_rows(quick: bool) -> list[dict]:
     from thor2exp.data.crops import CropDataset
     from thor2exp.data.uwis import UWISReader
-    from thor2exp.models.crops import CropParams, make_crop
+    from thor2exp.geometry.crops import CropParams, make_crop
 
     rng = np.random.default_rng(0)
     rep = 3 if quick else 10

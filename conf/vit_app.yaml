@@ -22,7 +22,7 @@ real: null                 # YCB real images joining the training side: a conf/d
 eval_dataset:              # a frame dataset to evaluate on: _target_ uwis | ocid | ... + its reader arguments
   _target_: null           # null = no evaluation
   root: null
-crops:                     # thor2exp.models.crops.CropParams
+crops:                     # thor2exp.geometry.crops.CropParams
   size: 224
   pad: 0.1
   min_side: 16

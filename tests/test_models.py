@@ -191,11 +191,12 @@ def test_best_weights_option_keeps_the_best_epoch():
 
 
 def test_inference_imports_do_not_load_lightning():
-    """thor2exp.models for inference / crop workers does not import Lightning; the training names still resolve."""
+    """thor2exp.models for inference and the crop stages (crop workers) do not import Lightning; the training names
+    still resolve."""
     import subprocess
     import sys
 
-    code = ("import sys, thor2exp.models.crops, thor2exp.models.library, thor2exp.models.mlp; "
+    code = ("import sys, thor2exp.data.crops, thor2exp.models.library, thor2exp.models.mlp; "
             "assert 'lightning' not in sys.modules, 'lightning imported'; "
             "from thor2exp.models import TrainParams; assert 'lightning' in sys.modules; print('ok')")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -1,4 +1,5 @@
-"""Crop geometry of the ViT baseline (models/crops.py): square padded boxes, image borders, normals window."""
+"""Crop geometry of the ViT baseline (geometry/crops.py; to_tensor: data/crops.py): square padded boxes, image
+borders, normals window."""
 
 import numpy as np
 import pytest
@@ -6,9 +7,9 @@ import torch
 
 from thor2exp.camera import Intrinsics
 from thor2exp.errors import EmptyMask
-from thor2exp.models.crops import (IMAGENET_MEAN, IMAGENET_STD, CropBox, CropParams, extract_box, make_crop,
-                                   square_box, to_tensor)
-from thor2exp.models.surface_normals import surface_normal_image
+from thor2exp.data.crops import IMAGENET_MEAN, IMAGENET_STD, to_tensor
+from thor2exp.geometry.crops import CropBox, CropParams, extract_box, make_crop, square_box
+from thor2exp.geometry.surface_normals import surface_normal_image
 
 INTR = Intrinsics(300.0, 300.0, 60.0, 50.0, 120, 100)
 

@@ -8,11 +8,12 @@ import pytest
 import torch
 
 from fabricate import corrupt, make_synthetic_library, make_uwis_tree, make_ycb_tree, small_intrinsics
-from thor2exp.data.crops import CropDataModule, CropEvalDataModule, FrameCropStage, SyntheticCropStage, crop_params
+from thor2exp.data.crop_datamodules import CropDataModule, CropEvalDataModule
+from thor2exp.data.crops import FrameCropStage, SyntheticCropStage, crop_params, to_tensor
 from thor2exp.data.library import SplitParams, split_library
 from thor2exp.data.synthetic import SyntheticLibrary
 from thor2exp.errors import ConfigError
-from thor2exp.models.crops import CropParams, make_crop, to_tensor
+from thor2exp.geometry.crops import CropParams, make_crop
 
 BOXES = (("red_box", (0.10, 0.06, 0.04), (200, 30, 30)), ("blue_slab", (0.12, 0.12, 0.02), (40, 60, 210)))
 AZ, PO = (0, 45, 90, 135, 180, 225, 270, 315), (40, 90, 140)

@@ -1,12 +1,12 @@
-"""Surface normals from depth (models/surface_normals.py): plane and sphere vs analytic normals, hole filling."""
+"""Surface normals from depth (geometry/surface_normals.py): plane and sphere vs analytic normals, hole filling."""
 
 import numpy as np
 import pytest
 
 from thor2exp.camera import Intrinsics
 from thor2exp.errors import ConfigError
-from thor2exp.models.surface_normals import (NormalsParams, fill_holes, normals_to_uint8, surface_normal_image,
-                                             surface_normals)
+from thor2exp.geometry.surface_normals import (NormalsParams, fill_holes, normals_to_uint8, surface_normal_image,
+                                               surface_normals)
 
 INTR = Intrinsics(525.0, 530.0, 160.3, 118.7, 320, 240)
 

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from thor2exp.data.crops import CropRecord
+from thor2exp.data.crops import CropRecord, to_tensor
 from thor2exp.errors import ConfigError
-from thor2exp.models.crops import to_tensor
 from thor2exp.models.vit import RGBDViT, ViTParams
 from thor2exp.models.vit_module import (ViTModule, ViTTrainParams, lr_factor, param_groups, predict_crops,
                                         vit_method_columns)

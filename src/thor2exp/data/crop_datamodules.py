@@ -1,8 +1,12 @@
-"""Lightning DataModules over the crop cache (:mod:`thor2exp.data.crops`): ViT training crops with the descriptor
-DataModules' split (plus optional real YCB crops) and the evaluated objects of a frame dataset.
+"""Lightning DataModules over the crop cache (:mod:`thor2exp.data.crops`).
 
-Kept apart from the stages, which import no Lightning themselves (``thor2exp.models``' package ``__init__``, which
-the crop geometry's import runs, currently imports the MLP training module and with it Lightning).
+* :class:`CropDataModule`: training crops of one view set with the descriptor DataModules' split
+  (:class:`~thor2exp.data.library.SplitParams`, same seed -> same split function) plus, optionally, the real
+  YCB crops (``real``: a ``conf/dataset/ycb_real.yaml`` mapping; its ``fraction`` / ``seed`` give the
+  "S + x % YCB" subset), which all go to the training side.
+* :class:`CropEvalDataModule`: the evaluated objects of a frame dataset with their crops and records.
+
+Kept apart from the stages, which import no Lightning (seconds): cache worker processes unpickle the stages only.
 """
 
 from __future__ import annotations

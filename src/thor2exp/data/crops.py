@@ -1,5 +1,5 @@
-"""Object crops (RGB + surface normals) for the ViT baseline, cached through :mod:`thor2exp.cache`, and their
-Lightning DataModules.
+"""Object crops (RGB + surface normals, :mod:`thor2exp.geometry.crops`) for the ViT baseline, cached through
+:mod:`thor2exp.cache`, their datasets and the model input's normalisation.
 
 Decoding a frame (three PNGs) and computing its normals costs far more than reading a cached crop, and a ViT
 reads every crop once per epoch, so crops are computed once per (data, crop parameters) and memory-mapped
@@ -14,14 +14,15 @@ reads every crop once per epoch, so crops are computed once per (data, crop para
   YCB object, or batches of ``frames_per_unit`` of its frames. Arrays ``rgb``, ``normals``, ``class_id``,
   ``instance_id`` int32, ``frame_index`` int32, ``box``; ``extra`` holds the frames (ids, tags), objects and
   excluded objects with their reasons (empty masks, unknown classes, corrupt files), as the descriptor stage.
-* :class:`CropDataModule` (in :mod:`.crop_datamodules`, importable from here): training crops of one view set with the descriptor DataModules' split
-  (:class:`~thor2exp.data.library.SplitParams`, same seed -> same split function) plus, optionally, the real
-  YCB crops (``real``: a ``conf/dataset/ycb_real.yaml`` mapping; its ``fraction`` / ``seed`` give the
-  "S + x % YCB" subset), which all go to the training side.
-* :class:`CropEvalDataModule`: the evaluated objects of a frame dataset with their crops and records.
+* The Lightning DataModules over these stages are in :mod:`.crop_datamodules` (``CropDataModule``: training crops
+  of one view set with the descriptor DataModules' split, plus optionally the real YCB crops;
+  ``CropEvalDataModule``: the evaluated objects of a frame dataset with their crops and records).
 
-Batches: ``(rgb (B, 3, S, S), normals (B, 3, S, S), y (B,))`` float32 ImageNet-normalised (training) and dicts
-``index, y, rgb, normals`` (evaluation).
+Batches (:class:`CropDataset`, :class:`CropEvalDataset`): ``(rgb (B, 3, S, S), normals (B, 3, S, S), y (B,))``
+float32 ImageNet-normalised (training) and dicts ``index, y, rgb, normals`` (evaluation). Model input:
+:func:`to_tensor` turns (B, S, S, 3) uint8 crops into (B, 3, S, S) float32 with the ImageNet mean / std
+normalisation (the statistics timm's ``vit_*_patch16_224`` weights were trained with), for RGB and normals; the
+ViT's ``predict_crops`` uses it too.
 """
 
 from __future__ import annotations
@@ -37,14 +38,17 @@ from ..cache import KeyInputs, UnitResult
 from ..config import build_params, to_plain
 from ..errors import ConfigError, CorruptInput, ObjectSkip, SkipCounter
 from ..hashing import file_manifest
-from ..models.crops import CropParams, make_crop, to_tensor
+from ..geometry.crops import CropParams, make_crop
 from .stages import FrameUnits, iter_unit_frames, plain_values, resolved_dataset_config
 
 __all__ = ["SyntheticCropStage", "FrameCropStage", "crop_params", "CropDataset", "CropEvalDataset", "CropRecord",
-           "CropDataModule", "CropEvalDataModule", "CROP_STAGE_VERSION"]
+           "CROP_STAGE_VERSION", "IMAGENET_MEAN", "IMAGENET_STD", "to_tensor"]
 
 #: Bump when the crop computation changes (normals, box geometry, resizing): it enters the cache keys.
 CROP_STAGE_VERSION = 1
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def crop_params(crops: Mapping[str, Any] | CropParams | None) -> CropParams:
@@ -276,10 +280,18 @@ class CropEvalDataset(CropDataset):
         return {k: v[0] for k, v in self.__getitems__([int(i)]).items()}
 
 
-def __getattr__(name: str):
-    # the DataModules import Lightning (seconds): load them on first use (cache workers unpickle the stages only)
-    if name in ("CropDataModule", "CropEvalDataModule"):
-        from . import crop_datamodules
+def to_tensor(images: np.ndarray, mean=IMAGENET_MEAN, std=IMAGENET_STD):
+    """(B, S, S, 3) or (S, S, 3) uint8 -> torch float32 (B, 3, S, S) / (3, S, S): (x / 255 − mean) / std."""
+    import torch
 
-        return getattr(crop_datamodules, name)
-    raise AttributeError(f"module 'thor2exp.data.crops' has no attribute {name!r}")
+    x = torch.from_numpy(np.ascontiguousarray(images))
+    single = x.ndim == 3
+    if single:
+        x = x[None]
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise ConfigError(f"crops: expected (B, S, S, 3) uint8 images, got {tuple(x.shape)}")
+    x = x.permute(0, 3, 1, 2).to(torch.float32).div_(255.0)
+    m = torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1)
+    s = torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1)
+    x = (x - m) / s
+    return x[0] if single else x

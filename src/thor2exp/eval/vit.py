@@ -50,7 +50,7 @@ def vit_method(vit: str | Path, objects: Sequence[ObjectInfo], class_names: Sequ
                frames_per_unit: int | None = 64) -> ExternalMethod:
     """The ViT's label / probability for each of ``objects`` (labels as indices into ``class_names``, the
     library's classes; the ViT's classes must be the same set)."""
-    from ..data.crops import CropEvalDataModule
+    from ..data.crop_datamodules import CropEvalDataModule
     from ..models.vit_app import load_vit, vit_note
     from ..models.vit_module import predict_crops
 

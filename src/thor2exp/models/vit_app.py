@@ -4,7 +4,7 @@
 composed config. Steps:
 
 1. the crop cache (``thor2exp.cache``) of the synthetic library and, with ``real``, of the YCB real images
-   (:class:`~thor2exp.data.crops.CropDataModule`, the descriptor DataModules' split);
+   (:class:`~thor2exp.data.crop_datamodules.CropDataModule`, the descriptor DataModules' split);
 2. ``lightning.seed_everything(seed)``, :class:`~thor2exp.models.vit_module.ViTModule`, a Trainer with the
    ``trainer`` settings (``precision: auto`` = ``bf16-mixed`` with CUDA, ``32-true`` on the CPU) and a
    checkpoint ``<output_root>/<name>/seed<seed>/_work/last.ckpt`` after every epoch: a rerun resumes from it;
@@ -160,7 +160,7 @@ def _f(x: float) -> str:
 def _evaluate(c: Mapping[str, Any], vit, class_names, run_dir: Path) -> dict[str, Any]:
     import numpy as np
 
-    from ..data.crops import CropEvalDataModule
+    from ..data.crop_datamodules import CropEvalDataModule
     from .vit_module import predict_crops
 
     dm = CropEvalDataModule(c["eval_dataset"], c["cache_dir"], crops=c.get("crops"),
@@ -224,7 +224,7 @@ def run_vit(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     run_dir.mkdir(parents=True, exist_ok=True)
     write_run_info(run_dir, c)
     out_dir = Path(c["output_root"]) / str(c["name"]) / f"seed{seed}"
-    from ..data.crops import CropDataModule
+    from ..data.crop_datamodules import CropDataModule
 
     L.seed_everything(seed, workers=True, verbose=False)
     dm = CropDataModule(dataset["root"], c["cache_dir"], view_set=c.get("view_set", "all"), crops=c.get("crops"),

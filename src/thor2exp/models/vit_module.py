@@ -159,7 +159,7 @@ def predict_crops(model: RGBDViT | ViTModule, crops: Any, batch_size: int = 32, 
     :class:`~thor2exp.data.crops.CropEvalDataset` / ``CropDataset``, or an iterable of batches (dicts with
     ``rgb`` / ``normals`` tensors, or ``(rgb, normals, y)`` tuples, ImageNet-normalised). Dataset order is kept.
     """
-    from .crops import to_tensor
+    from ..data.crops import to_tensor
 
     net = model.vit if isinstance(model, ViTModule) else model
     was_training = net.training

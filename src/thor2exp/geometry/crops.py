@@ -14,8 +14,8 @@ Geometry (pixel (row, col) = the pixel's top-left corner; a box covers rows ``to
 The surface normals are computed on the part of the box inside the image plus a 1-pixel margin (so the central
 differences at the box border see real neighbours), with the frame's intrinsics and the window's origin.
 
-Model input: :func:`to_tensor` turns (B, S, S, 3) uint8 crops into (B, 3, S, S) float32 with the ImageNet mean /
-std normalisation (the statistics timm's ``vit_*_patch16_224`` weights were trained with), for RGB and normals.
+numpy and OpenCV only: the crop stages (:mod:`thor2exp.data.crops`, which also holds ``to_tensor``, the ImageNet
+normalisation of the model input) and the ViT (:mod:`thor2exp.models.vit_module`) both use it.
 """
 
 from __future__ import annotations
@@ -29,11 +29,7 @@ from ..camera import Intrinsics
 from ..errors import ConfigError, EmptyMask
 from .surface_normals import NormalsParams, surface_normal_image
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "CropParams", "CropBox", "Crop", "square_box", "extract_box",
-           "resize_square", "make_crop", "to_tensor"]
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+__all__ = ["CropParams", "CropBox", "Crop", "square_box", "extract_box", "resize_square", "make_crop"]
 
 
 @dataclass(frozen=True)
@@ -41,7 +37,7 @@ class CropParams:
     """size: output side in pixels (224 for ``vit_*_patch16_224``); pad: margin on every side as a fraction of the
     mask box's longer side; min_side: the smallest box side in source pixels; mask_background: set pixels outside
     the instance mask to 0 (default False: the box shows the surroundings, as a detector crop does);
-    normals: :class:`~thor2exp.models.surface_normals.NormalsParams`."""
+    normals: :class:`~thor2exp.geometry.surface_normals.NormalsParams`."""
 
     size: int = 224
     pad: float = 0.1
@@ -169,19 +165,3 @@ def make_crop(rgb: np.ndarray, depth_m: np.ndarray | None, mask: np.ndarray, int
     return Crop(resize_square(rgb_box, size), resize_square(normals_box, size), box,
                 resize_square(mask_box.astype(np.uint8), size, nearest=True).astype(bool))
 
-
-def to_tensor(images: np.ndarray, mean=IMAGENET_MEAN, std=IMAGENET_STD):
-    """(B, S, S, 3) or (S, S, 3) uint8 -> torch float32 (B, 3, S, S) / (3, S, S): (x / 255 − mean) / std."""
-    import torch
-
-    x = torch.from_numpy(np.ascontiguousarray(images))
-    single = x.ndim == 3
-    if single:
-        x = x[None]
-    if x.ndim != 4 or x.shape[-1] != 3:
-        raise ConfigError(f"crops: expected (B, S, S, 3) uint8 images, got {tuple(x.shape)}")
-    x = x.permute(0, 3, 1, 2).to(torch.float32).div_(255.0)
-    m = torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1)
-    s = torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1)
-    x = (x - m) / s
-    return x[0] if single else x
