@@ -36,10 +36,10 @@ from .params import (
 from .slicing import Slices, column_index, slice_cloud
 from .diagrams import slice_diagrams
 from .images import persistence_images
-from .tops import TopsResult, tops_images, tops_vector
+from .tops import TopsResult, tops_vector
 from .tops2 import (Palette, color_embeddings, color_matrices, embeddings_from_matrices, tops2_embeddings,
                     tops2_vector)
-from .fused import Descriptors, compute_descriptors
+from .fused import Descriptors, compute_descriptors, tops_images
 from .features import FEATURES, feature_dim, layer_features
 
 __all__ = [

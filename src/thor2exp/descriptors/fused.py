@@ -10,7 +10,7 @@ from .diagrams import filter_pairs, ph0_diagrams, split_pairs, thor_pairs, thor_
 from .images import column_pair_images, persistence_images
 from .params import DescriptorParams, strip_grid
 from .slicing import check_points, column_index, lattice_column_index, round_keys, slice_cloud, z_layers
-from .tops import tops_vector
+from .tops import TopsResult, tops_vector
 from .tops2 import (Palette, check_colors, color_embeddings, color_embeddings_cells, strip_index, strips_for,
                     tops2_vector)
 
@@ -106,6 +106,27 @@ def compute_descriptors(points: np.ndarray, colors: np.ndarray | None, palette: 
         strip = strips_for(s.x, col, params)
         embeddings = color_embeddings(s.layer, strip, colors, palette, n_keep, params.n_strips(), params.tops2)
     return Descriptors(images=images, embeddings=embeddings, n_layers=n_layers)
+
+
+def tops_images(points: np.ndarray, params: DescriptorParams, test_time: bool) -> TopsResult:
+    """Slices → diagrams → persistence images of an aligned cloud (spec §4.1 steps 6-7, §6.3 step 14).
+
+    Parameters
+    ----------
+    points:
+        (N, 3) float64 final aligned object points, scaled units.
+    params:
+        :class:`DescriptorParams` (``tops2`` is ignored).
+    test_time:
+        Apply the test-time persistence filter (pers ≤ 0.75) to every slice.
+
+    Raises
+    ------
+    ExtentOverflow, EmptyDiagram, TooFewPoints
+        ObjectSkip subclasses; callers count them.
+    """
+    d = compute_descriptors(points, None, None, params, test_time)
+    return TopsResult(images=d.images, n_layers=d.n_layers)
 
 
 def _thor_table(pts: np.ndarray, colors: np.ndarray | None, palette: Palette | None, params: DescriptorParams,

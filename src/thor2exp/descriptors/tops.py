@@ -1,12 +1,11 @@
-"""TOPS: per-slice persistence images of an aligned cloud and the padded L-layer vector (spec §4.1-§4.5)."""
+"""TOPS: the per-slice persistence images of an aligned cloud (:class:`TopsResult`, computed by
+:func:`thor2exp.descriptors.fused.tops_images`) and the padded L-layer vector (spec §4.1-§4.5)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-
-from .params import DescriptorParams
 
 
 @dataclass(frozen=True)
@@ -23,29 +22,6 @@ class TopsResult:
 
     images: np.ndarray
     n_layers: int
-
-
-def tops_images(points: np.ndarray, params: DescriptorParams, test_time: bool) -> TopsResult:
-    """Slices → diagrams → persistence images of an aligned cloud (spec §4.1 steps 6-7, §6.3 step 14).
-
-    Parameters
-    ----------
-    points:
-        (N, 3) float64 final aligned object points, scaled units.
-    params:
-        :class:`DescriptorParams` (``tops2`` is ignored).
-    test_time:
-        Apply the test-time persistence filter (pers ≤ 0.75) to every slice.
-
-    Raises
-    ------
-    ExtentOverflow, EmptyDiagram, TooFewPoints
-        ObjectSkip subclasses; callers count them.
-    """
-    from .fused import compute_descriptors
-
-    d = compute_descriptors(points, None, None, params, test_time)
-    return TopsResult(images=d.images, n_layers=d.n_layers)
 
 
 def tops_vector(images: np.ndarray, layers: int) -> np.ndarray:
