@@ -1,4 +1,4 @@
-"""Recognition for a robot: frame in -> labels out, end to end (``thor2exp.recognize.Recognizer``).
+"""Recognition for a robot: frame in -> labels out, end to end (``thor2exp.robot.recognize.Recognizer``).
 
 A synthetic 1280 x 720 frame with six objects (``thor2exp.testing.geometry.demo_frame``, 0.5 mm depth noise),
 described by a warm :class:`~thor2exp.describer.FrameDescriber` with 2 worker processes (the 2 cores), then
@@ -56,7 +56,7 @@ def run(quick: bool = False) -> list[dict]:
     from thor2exp.eval.evaluate import EvalParams
     from thor2exp.geometry import instance_boxes, object_cloud
     from thor2exp.testing.geometry import demo_frame
-    from thor2exp.recognize import Recognizer
+    from thor2exp.robot.recognize import Recognizer
 
     rep = 10 if quick else 60
     K = Intrinsics.uwis()

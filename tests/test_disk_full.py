@@ -319,7 +319,7 @@ UNGUARDED_OK = {
     ("models/curves.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
     ("color/network.py", "save"): "get_or_build calls ColorNetwork.save, which guards itself",
     ("describer.py", "fdopen"): "the RAM file of a shipped frame: a full /dev/shm falls back to pickling the frame",
-    ("recognize_app.py", "open"): "predictions.jsonl is appended by append_line, which guards each line",
+    ("robot/app.py", "open"): "predictions.jsonl is appended by append_line, which guards each line",
     ("models/library.py", "save"): "safetensors into bytes, then atomic_write_bytes (model folders)",
     ("models/vit_app.py", "save"): "safetensors into bytes, then atomic_write_bytes (the ViT's model folder)",
     ("models/checkpoint.py", "open"): "write_atomically: removes its temporary file, raises DiskFullError (tested)",
@@ -370,7 +370,7 @@ def test_every_file_write_is_guarded_or_listed():
 
 
 def test_a_streamed_predictions_file_keeps_whole_lines(tmp_path):
-    from thor2exp.recognize_app import append_line
+    from thor2exp.robot.app import append_line
 
     path = tmp_path / "predictions.jsonl"
     with open(path, "wb", buffering=0) as out:

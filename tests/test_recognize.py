@@ -29,7 +29,7 @@ def frames(setup):  # noqa: F811
 
 @pytest.fixture(scope="module")
 def rec(setup):  # noqa: F811
-    from thor2exp.recognize import Recognizer
+    from thor2exp.robot.recognize import Recognizer
 
     r = Recognizer.load(setup["train_run"], method="thor2", rules={"dimensions": str(setup["dims"])})
     yield r
@@ -94,7 +94,7 @@ def test_bad_frames_give_reasons(frames, rec):
 
 
 def test_dead_worker_replaced_and_frame_retried(setup, frames, rec):  # noqa: F811
-    from thor2exp.recognize import Recognizer
+    from thor2exp.robot.recognize import Recognizer
 
     f = next(iter(frames.values()))
     ref = rec(f.rgb, f.depth_m, f.labels, f.intrinsics)
@@ -110,7 +110,7 @@ def test_dead_worker_replaced_and_frame_retried(setup, frames, rec):  # noqa: F8
 
 def test_load_errors(setup, tmp_path):  # noqa: F811
     from thor2exp.errors import ConfigError
-    from thor2exp.recognize import Recognizer
+    from thor2exp.robot.recognize import Recognizer
 
     with pytest.raises(ConfigError, match="no such folder"):
         Recognizer.load(tmp_path / "nope")
@@ -170,7 +170,7 @@ def test_bundled_library_needs_no_training_cache(setup, frames, rec, tmp_path): 
     import shutil
 
     from thor2exp.errors import ConfigError
-    from thor2exp.recognize import Recognizer, bundle_library
+    from thor2exp.robot.recognize import Recognizer, bundle_library
 
     lib = tmp_path / "lib"
     shutil.copytree(setup["lib"], lib)
@@ -195,8 +195,8 @@ def test_onnx_export_and_backend(setup, frames, rec, tmp_path):  # noqa: F811
     import shutil
 
     from thor2exp.errors import ConfigError
-    from thor2exp.onnx_export import export_onnx
-    from thor2exp.recognize import Recognizer
+    from thor2exp.robot.onnx_export import export_onnx
+    from thor2exp.robot.recognize import Recognizer
 
     lib = tmp_path / "lib"
     shutil.copytree(setup["lib"], lib)
@@ -244,3 +244,11 @@ def test_recognize_app_sigint_keeps_written_frames(setup, tmp_path):  # noqa: F8
     assert 2 <= len(lines) < 60 and all(json.loads(s)["objects"] for s in lines)
     summ = json.loads((pred.parent / "recognize_summary.json").read_text())
     assert summ["interrupted"] and summ["counts"]["frames"] == len(lines)
+
+
+def test_the_older_import_path_reexports_the_recogniser():
+    """``from thor2exp.recognize import Recognizer`` (the path before the robot package) names the same objects."""
+    import thor2exp.recognize as old
+    from thor2exp.robot import recognize as new
+
+    assert old.__all__ == new.__all__ and all(getattr(old, n) is getattr(new, n) for n in new.__all__)

@@ -402,6 +402,6 @@ def evaluate(cfg: DictConfig) -> None:
 @hydra.main(config_path=CONF_PATH, config_name="recognize_app", version_base="1.3")
 def recognize(cfg: DictConfig) -> None:
     """thor2-recognize: labels for every frame of a folder with a trained library (docs/recognize.md)."""
-    from thor2exp.recognize_app import run_recognize
+    from thor2exp.robot.app import run_recognize
 
     run_app("thor2-recognize", run_recognize, cfg, ("library",))

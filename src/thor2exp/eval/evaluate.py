@@ -158,7 +158,7 @@ class EvalPlan:
 def plan_views(views: Sequence[Any], params: EvalParams, max_layers: int) -> DecisionPlan:
     """The :class:`DecisionPlan` of objects' view facts under ``params.layer_source`` (L clamped to the library's
     ``max_layers``; ``max``: always ``max_layers``). Shared by :func:`plan_evaluation` and the robot recogniser
-    (:mod:`thor2exp.recognize`), so both plan one way."""
+    (:mod:`thor2exp.robot.recognize`), so both plan one way."""
     plan = plan_from_views(views, max_layers=max_layers)
     if params.layer_source == "max":
         plan = DecisionPlan(plan.sets, np.full_like(plan.layers, int(max_layers)), plan.return_code)

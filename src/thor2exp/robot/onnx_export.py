@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 __all__ = ["ONNX_FILE", "export_onnx", "OnnxPredictor"]
 
@@ -59,8 +59,8 @@ def export_onnx(library_dir: str | Path, check_rows: int = 64, atol: float = 1e-
     """Export every model of the library to ONNX and check onnxruntime against torch; returns the files."""
     import torch
 
-    from .eval.library import resolve_library_dir
-    from .models.library import ModelLibrary
+    from ..eval.library import resolve_library_dir
+    from ..models.library import ModelLibrary
 
     lib = ModelLibrary.load(resolve_library_dir(library_dir))
     rng = np.random.default_rng(seed)
@@ -94,7 +94,7 @@ class OnnxPredictor:
     Every session is created here, once, so no frame pays for building one."""
 
     def __init__(self, library: Any, threads: int = 1):
-        from .eval.library import LibraryPredictor, make_pool
+        from ..eval.library import LibraryPredictor, make_pool
 
         meta = LibraryPredictor(library)  # the class list / dims checks, one implementation
         self.library, self.class_names, self._meta = library, meta.class_names, meta
@@ -102,7 +102,7 @@ class OnnxPredictor:
         missing = [str(Path(library[k].path)) for k in library if not (Path(library[k].path) / ONNX_FILE).is_file()]
         if missing:
             raise ConfigError(f"backend onnx: no {ONNX_FILE} in {missing[:3]} ({len(missing)} model folders); run "
-                              f"thor2exp.onnx_export.export_onnx on the library first")
+                              f"thor2exp.robot.onnx_export.export_onnx on the library first")
         self._sessions: dict[tuple[str, str, int], Any] = {k: _session(Path(library[k].path) / ONNX_FILE)
                                                            for k in library}
         self._pool = make_pool(threads, "thor2exp-onnx")
@@ -119,7 +119,7 @@ class OnnxPredictor:
 
     def predict_many(self, requests: list[tuple[str, str, int, np.ndarray]]) -> list[np.ndarray]:
         """``predict`` of each (family, view_set, layers, x), concurrently on ``threads`` threads."""
-        from .eval.library import run_requests
+        from ..eval.library import run_requests
 
         return run_requests(self.predict, requests, self._pool)
 

@@ -1,7 +1,7 @@
 """The ``thor2-recognize`` app: a folder of frames in the UW-IS layout × a trained library -> predictions
 (JSON lines, one line per frame) and annotated images (docs/recognize.md).
 
-Per frame every instance of the label image is recognised by :class:`thor2exp.recognize.Recognizer` (no Hydra
+Per frame every instance of the label image is recognised by :class:`thor2exp.robot.recognize.Recognizer` (no Hydra
 below this file). Annotated images: a box per instance, green when the label equals the ground truth, red when
 it does not, yellow when the frame names no ground-truth class for it, grey for an instance that was not
 recognised (with its reason), as the paper's Fig. 4.
@@ -16,10 +16,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .config import to_plain
-from .errors import ConfigError, DiskFullError, disk_full_as_error, require_keys
-from .interrupt import Interrupted
-from .runinfo import atomic_write_bytes, atomic_write_text, write_run_info
+from ..config import to_plain
+from ..errors import ConfigError, DiskFullError, disk_full_as_error, require_keys
+from ..interrupt import Interrupted
+from ..runinfo import atomic_write_bytes, atomic_write_text, write_run_info
 
 __all__ = ["run_recognize", "annotate"]
 
@@ -99,7 +99,7 @@ def run_recognize(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     """Recognise every frame of ``input``; write ``predictions.jsonl``, ``images/`` and ``recognize_summary.json``."""
     from tqdm.auto import tqdm
 
-    from .data.frames import build_reader
+    from ..data.frames import build_reader
     from .recognize import Recognizer
 
     t0 = time.perf_counter()
