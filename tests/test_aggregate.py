@@ -15,8 +15,8 @@ import yaml
 
 import re
 
-from thor2exp.aggregate import (IncomparableRuns, build_table, collect, main, paper_view, to_latex, to_markdown,
-                                write_table)
+from thor2exp.experiments.aggregate import (IncomparableRuns, build_table, collect, main, paper_view, to_latex,
+                                            to_markdown, write_table)
 
 ROOT = Path(__file__).resolve().parents[1]
 

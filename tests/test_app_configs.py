@@ -78,7 +78,7 @@ def test_one_rule_for_workers_and_paths(tmp_path, monkeypatch):
 
 
 def test_every_app_builds_one_frozen_typed_config(tmp_path, monkeypatch):
-    from thor2exp.app import MainAppConfig
+    from thor2exp.experiments.main import MainAppConfig
     from thor2exp.color.app import ColornetAppConfig
     from thor2exp.data.app import PrepareAppConfig
     from thor2exp.describe import DescribeParams
@@ -105,7 +105,7 @@ def test_every_app_builds_one_frozen_typed_config(tmp_path, monkeypatch):
 
 
 def test_main_composes_the_dataset_group_for_its_stages():
-    from thor2exp.app import MainAppConfig
+    from thor2exp.experiments.main import MainAppConfig
 
     cfg = OmegaConf.to_container(_compose("main", ["data_root=/d"]), resolve=True)
     assert cfg["datasets"]["views"]["_target_"] == "thor2exp.data.synthetic.SyntheticLibrary"

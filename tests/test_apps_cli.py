@@ -318,6 +318,8 @@ def test_wheel_ships_the_configs_and_runs_outside_the_checkout(tmp_path, cache):
     (whl,) = (tmp_path / "dist").glob("thor2exp-*.whl")
     names = zipfile.ZipFile(whl).namelist()
     assert "thor2exp/conf/main.yaml" in names and "thor2exp/conf/paths/default.yaml" in names
+    assert {"thor2exp/experiments/pipeline.py", "thor2exp/robot/recognize.py", "thor2exp/geometry/crops.py",
+            "thor2exp/recognize.py"} <= set(names)  # every package of the house, and the Recognizer shim
 
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)

@@ -311,10 +311,10 @@ def test_a_full_disk_under_the_run_folder(views, tmp_path, small_disk):
 
 #: Writes that need no guard of their own, and why (file, call) -> reason.
 UNGUARDED_OK = {
-    ("aggregate.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
+    ("experiments/aggregate.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
     ("color/plot.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
     ("eval/outputs.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
-    ("eval/fusion_study.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
+    ("experiments/fusion_study.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
     ("eval/validation.py", "savez"): "into a BytesIO, then atomic_write_bytes",
     ("models/curves.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
     ("color/network.py", "save"): "get_or_build calls ColorNetwork.save, which guards itself",
@@ -364,7 +364,7 @@ def _unguarded_writes() -> list[tuple[str, int, str]]:
 def test_every_file_write_is_guarded_or_listed():
     """A new writer that bypasses atomic_write_* / disk_full_as_error would print a traceback on a full disk."""
     found = _unguarded_writes()
-    assert ("aggregate.py", "savefig") in {(f, n) for f, _, n in found}  # the scan sees calls (not vacuous)
+    assert ("experiments/aggregate.py", "savefig") in {(f, n) for f, _, n in found}  # the scan sees calls (not vacuous)
     bad = [f"{f}:{line} {n}" for f, line, n in found if (f, n) not in UNGUARDED_OK]
     assert not bad, f"unguarded writes (use thor2exp.runinfo.atomic_write_* or errors.disk_full_as_error): {bad}"
 
@@ -415,7 +415,7 @@ def test_a_full_ram_folder_sends_the_frame_pickled_instead(tmp_path, small_disk)
 
 
 def test_thor2_aggregate_names_its_out_folder(tmp_path, monkeypatch, capsys):
-    from thor2exp import aggregate
+    from thor2exp.experiments import aggregate
 
     monkeypatch.setattr(aggregate, "collect", lambda d: [])
     monkeypatch.setattr(aggregate, "build_table", lambda runs: None)

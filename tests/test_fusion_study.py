@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from thor2exp.eval.fusion_study import RULE_NAMES, StudyError, build_study, collect_runs, main, to_csv, write_study
+from thor2exp.experiments.fusion_study import (RULE_NAMES, StudyError, build_study, collect_runs, main, to_csv,
+                                              write_study)
 
 ROOT = Path(__file__).resolve().parents[1]
 TRUTH = ["a", "a", "b", "b", "c", "c", "a", "b", "c", "a"]
@@ -140,7 +141,7 @@ def test_smoke_library_redecided_by_every_rule_without_retraining(tmp_path, rule
     study = [sys.executable, "-c", "from thor2exp.cli import fusion_study; fusion_study()"]
     from hydra import compose, initialize_config_dir
 
-    from thor2exp.pipeline import run_pipeline
+    from thor2exp.experiments.pipeline import run_pipeline
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         first = run_pipeline(compose("run", overrides=base), tmp_path / "first")  # trains the library

@@ -46,7 +46,7 @@ def _tiny(tmp_path: Path) -> list[str]:
 
 
 def test_main_job_runs_end_to_end_and_resumes(tmp_path, capsys):
-    from thor2exp.app import run_main
+    from thor2exp.experiments.main import run_main
 
     cfg = _compose("main", _tiny(tmp_path))
     first = run_main(cfg, tmp_path / "run1")
@@ -74,7 +74,7 @@ def test_main_job_runs_end_to_end_and_resumes(tmp_path, capsys):
 
 
 def test_main_job_rejects_a_misspelt_key(tmp_path):
-    from thor2exp.app import run_main
+    from thor2exp.experiments.main import run_main
 
     cfg = _compose("main", _tiny(tmp_path) + ["+wokers=2"])
     with pytest.raises(ConfigError, match="wokers"):

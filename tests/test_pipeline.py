@@ -60,7 +60,7 @@ def test_custom_experiment_takes_any_dataset_on_the_command_line():
 def test_render_job_auto_renders_the_scenes_only_when_they_are_evaluated(tmp_path, monkeypatch, capsys):
     """``render_job=auto``: thor2-render gets job=both when dataset.root is this run's scenes folder, else views."""
     import thor2exp.render.app as render_app
-    from thor2exp.pipeline import run_pipeline
+    from thor2exp.experiments.pipeline import run_pipeline
 
     jobs = []
 
@@ -91,7 +91,7 @@ def _smoke(tmp_path: Path, extra=()) -> list[str]:
 
 
 def test_a_misspelt_key_or_missing_dataset_fails_naming_it(tmp_path):
-    from thor2exp.pipeline import run_pipeline
+    from thor2exp.experiments.pipeline import run_pipeline
 
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['sed'\]"):
         run_pipeline(_compose(_smoke(tmp_path, ["+sed=1"])), tmp_path / "r")
@@ -103,7 +103,7 @@ def test_a_misspelt_key_or_missing_dataset_fails_naming_it(tmp_path):
 
 
 def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, capsys):
-    from thor2exp.pipeline import run_pipeline
+    from thor2exp.experiments.pipeline import run_pipeline
 
     cfg = _compose(_smoke(tmp_path))
     first = run_pipeline(cfg, tmp_path / "run1")
@@ -147,7 +147,7 @@ def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, caps
 
 
 def test_vit_stage_is_off_by_default_and_keys_are_checked(tmp_path):
-    from thor2exp.pipeline import run_pipeline
+    from thor2exp.experiments.pipeline import run_pipeline
 
     cfg = _compose(["experiment=uwis_table2", "render.objects.manifest=x.yaml"])
     assert cfg.vit.enabled is False and cfg.vit.model.init_seed == cfg.seed
@@ -201,7 +201,7 @@ def test_no_object_unity_reuses_the_training_side():
     from thor2exp.describe import DescribeParams
     from thor2exp.geometry import ViewParams
     from thor2exp.hashing import stable_hash
-    from thor2exp.pipeline import _training_descriptor
+    from thor2exp.experiments.pipeline import _training_descriptor
 
     base = OmegaConf.to_container(_compose(["experiment=smoke"]).descriptor, resolve=True)
     abl = OmegaConf.to_container(_compose(["experiment=smoke", "ablation=no_object_unity"]).descriptor, resolve=True)

@@ -334,7 +334,7 @@ def prepare(cfg: DictConfig) -> None:
 @hydra.main(config_path=CONF_PATH, config_name="main", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     """The end-to-end main job on the configured dataset (thor2-main)."""
-    from thor2exp.app import run_main
+    from thor2exp.experiments.main import run_main
 
     run_app("thor2-main", run_main, cfg, ("data_root", "cache_dir"))
 
@@ -343,21 +343,21 @@ def main(cfg: DictConfig) -> None:
 @hydra.main(config_path=CONF_PATH, config_name="run", version_base="1.3")
 def run(cfg: DictConfig) -> None:
     """The composed pipeline: colour network -> views -> descriptors -> library -> evaluation (thor2-run)."""
-    from thor2exp.pipeline import run_pipeline
+    from thor2exp.experiments.pipeline import run_pipeline
 
     run_app("thor2-run", run_pipeline, cfg, ("data_root", "cache_dir"))
 
 
 def aggregate() -> None:
     """A sweep's run folders -> the paper-style tables (thor2-aggregate SWEEP_DIR). Plain argparse, not Hydra."""
-    from thor2exp.aggregate import main as aggregate_main
+    from thor2exp.experiments.aggregate import main as aggregate_main
 
     raise SystemExit(aggregate_main())
 
 
 def fusion_study() -> None:
     """The fusion rules' evaluations of a sweep -> one table (thor2-fusion-study SWEEP_DIR). Plain argparse."""
-    from thor2exp.eval.fusion_study import main as study_main
+    from thor2exp.experiments.fusion_study import main as study_main
 
     raise SystemExit(study_main())
 

@@ -13,7 +13,8 @@ numbered sub-folder of the run folder (so nothing a stage wrote is overwritten b
 Every stage resumes: a rerun with the same config reuses the colour network, the rendered views and frames and
 the cached descriptors, and only computes what is missing. Training the M1 / M2 view-set libraries, the THOR2
 decision and the paper-style tables are not part of this job; the composed pipeline ``thor2-run``
-(:mod:`thor2exp.pipeline`) runs them, and the summary points there rather than printing numbers it did not compute.
+(:mod:`thor2exp.experiments.pipeline`) runs them, and the summary points there rather than printing numbers it did
+not compute.
 """
 
 from __future__ import annotations
@@ -24,9 +25,9 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from .config import build_params, check_bool, check_folder_target, check_workers, to_plain, user_path
-from .errors import ConfigError
-from .runinfo import atomic_write_text, write_run_info
+from ..config import build_params, check_bool, check_folder_target, check_workers, to_plain, user_path
+from ..errors import ConfigError
+from ..runinfo import atomic_write_text, write_run_info
 
 __all__ = ["MainAppConfig", "run_main"]
 
@@ -85,9 +86,9 @@ class MainAppConfig:
 
 def run_main(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     """Run every stage of the default pipeline that exists; return (and write) the summary."""
-    from .color.app import ColornetAppConfig, run_colornet
-    from .data.app import PrepareAppConfig, run_prepare
-    from .render.app import RenderAppConfig, run_render
+    from ..color.app import ColornetAppConfig, run_colornet
+    from ..data.app import PrepareAppConfig, run_prepare
+    from ..render.app import RenderAppConfig, run_render
 
     t_start = time.perf_counter()
     c = dict(to_plain(cfg) or {})

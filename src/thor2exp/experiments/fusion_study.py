@@ -38,7 +38,7 @@ import numpy as np
 
 from ..errors import Thor2Error
 from ..runinfo import atomic_write_bytes, atomic_write_text
-from .metrics import mcnemar_exact
+from ..eval.metrics import mcnemar_exact
 
 __all__ = ["RULE_ORDER", "RULE_NAMES", "StudyError", "EvalRun", "Study", "collect_runs", "build_study", "to_markdown",
            "to_csv", "write_study", "main"]

@@ -27,9 +27,9 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
-from .errors import DiskFullError, Thor2Error
-from .runinfo import atomic_write_bytes
-from .runinfo import atomic_write_text
+from ..errors import DiskFullError, Thor2Error
+from ..runinfo import atomic_write_bytes
+from ..runinfo import atomic_write_text
 
 __all__ = ["IncomparableRuns", "Table", "collect", "build_table", "pooled_intervals", "write_table", "main"]
 
@@ -216,7 +216,7 @@ def mcnemar_tests(runs: Sequence[Run]) -> tuple[tuple[str, str, Mapping[int, tup
     (``thor2``: every method) and their ``06_eval/predictions.csv``. Empty when there are none."""
     import numpy as np
 
-    from .eval.metrics import mcnemar_exact
+    from ..eval.metrics import mcnemar_exact
 
     out: dict[tuple[str, str], dict[int, tuple[float, int, int]]] = {}
     for r in sorted((r for r in runs if r.ablation == "thor2" and r.seed is not None), key=lambda r: r.seed):

@@ -21,7 +21,7 @@ into a numbered sub-folder of the run folder:
 6. ``06_eval``      the evaluation in ``<data_root>/eval/<key>``: ``key`` hashes the library key, the seed and every
    evaluation setting (with the ViT: its folder, so its key and seed); a finished one (``eval_summary.json``) is not
    recomputed. Its files are copied into the run folder;
-7. ``run_summary.json`` + the printed report (what :mod:`thor2exp.aggregate` reads).
+7. ``run_summary.json`` + the printed report (what :mod:`thor2exp.experiments.aggregate` reads).
 """
 
 from __future__ import annotations
@@ -33,10 +33,10 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from .config import to_plain
-from .errors import ConfigError, disk_full_as_error, require_keys
-from .hashing import stable_hash
-from .runinfo import atomic_write_text, write_run_info
+from ..config import to_plain
+from ..errors import ConfigError, disk_full_as_error, require_keys
+from ..hashing import stable_hash
+from ..runinfo import atomic_write_text, write_run_info
 
 __all__ = ["run_pipeline", "shape_group_accuracy", "flatten_accuracy"]
 
@@ -94,7 +94,7 @@ def shape_group_accuracy(metrics: Mapping[str, Any], groups: Mapping[str, str]) 
 def _procedural_groups(objects_cfg: Mapping[str, Any]) -> dict[str, str]:
     if (objects_cfg or {}).get("source") != "procedural":
         return {}
-    from .render.procedural import procedural_objects
+    from ..render.procedural import procedural_objects
 
     return {o.name: str(o.info["shape_group"]) for o in procedural_objects(int(objects_cfg.get("seed", 0)))}
 
@@ -110,11 +110,11 @@ def _training_descriptor(descriptor: Any) -> Any:
 
 def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     """Run (or skip) every stage of the composed pipeline; write and return ``run_summary.json``."""
-    from .color.app import run_colornet
-    from .data.app import run_prepare
-    from .eval.app import run_eval
-    from .models.app import run_train
-    from .render.app import run_render
+    from ..color.app import run_colornet
+    from ..data.app import run_prepare
+    from ..eval.app import run_eval
+    from ..models.app import run_train
+    from ..render.app import run_render
 
     t_start = time.perf_counter()
     c = dict(to_plain(cfg) or {})
@@ -162,9 +162,9 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     # The evaluation's class list = the library's = render.objects' names (thor2-eval defaults to the same, so
     # stage 04 and the evaluation share one descriptor cache entry); a dataset declaring classes the library
     # lacks is refused now, before anything is rendered or computed.
-    from .config import build_params, user_path
-    from .eval.app import dataset_with_library_classes
-    from .render.objects import ObjectSetParams, load_object_set
+    from ..config import build_params, user_path
+    from ..eval.app import dataset_with_library_classes
+    from ..render.objects import ObjectSetParams, load_object_set
 
     objects_params = build_params(ObjectSetParams, (c.get("render") or {}).get("objects") or {}, "render.objects")
     if objects_params.manifest is not None:
@@ -191,14 +191,14 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
               "progress": progress}
     views = stage("03_prepare_views", run_prepare, dict(common, dataset={
         "_target_": "thor2exp.data.synthetic.SyntheticLibrary", "root": str(views_root)}))
-    from .data.synthetic import SyntheticLibrary
+    from ..data.synthetic import SyntheticLibrary
 
     if tuple(SyntheticLibrary(views_root, require_complete=False).classes) != library_classes:
         raise ConfigError(f"{views_root}: the view library's classes differ from render.objects' "
                           f"{list(library_classes)}; render into another data_root")
     scenes = stage("04_prepare_scenes", run_prepare, dict(common, dataset=eval_dataset))
     # a dataset without a class file (real UW-IS, OCID): its objects tell, now, before the library is trained
-    from .eval.app import check_prepared_classes
+    from ..eval.app import check_prepared_classes
 
     check_prepared_classes(scenes["entries"][-1]["path"], library_classes, declared,
                            str((c.get("eval") or {}).get("classes", "library")))
@@ -224,7 +224,7 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
 
     vit = None
     if vit_cfg.get("enabled"):
-        from .models.vit_app import run_vit
+        from ..models.vit_app import run_vit
 
         vkey = stable_hash("vit-v1", render_cfg.get("objects"), render_cfg.get("views"), c.get("split"),
                            {k: vit_cfg.get(k) for k in ("model", "view_set", "crops", "train", "batch_size")},
@@ -311,7 +311,7 @@ def run_pipeline(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
 
 def _rules_line(rules: Mapping[str, Any], class_names) -> str:
     """metrics.json's rule settings as thor2-eval prints them (which codes, from where)."""
-    from .eval.rules import RuleCodes, describe_rules
+    from ..eval.rules import RuleCodes, describe_rules
 
     rc = None if not rules.get("source") else RuleCodes({k: tuple(v) for k, v in (rules.get("codes") or {}).items()},
                                                          str(rules["source"]))
