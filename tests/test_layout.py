@@ -1,5 +1,6 @@
-"""The code layout rules of docs/ARCHITECTURE.md, checked on the source: one-way imports, no private names across
-modules, one home per on-disk format, test helpers in ``thor2exp.testing`` only, and no silently skipped tests."""
+"""The code layout rules of docs/ARCHITECTURE.md, checked on the source: every module on a floor and every import
+going down or sideways, no circle of imports, no private names across modules, one home per on-disk format, test
+helpers in ``thor2exp.testing`` only, and no silently skipped tests."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import Iterable
 
 import pytest
 
@@ -46,6 +48,102 @@ def _imports(path: Path) -> list[tuple[str, list[str], int]]:
     return out
 
 
+#: The floors of docs/ARCHITECTURE.md ("The house"), bottom first: (name, rooms). A room is a package or a module;
+#: a module is on the floor of the longest room that is it or a package above it (the root package ``thor2exp``
+#: only by that exact name, so a new root module is on no floor until it is placed), and a ``__main__`` module (run
+#: by ``python -m``, never imported) is with the entry points. An import goes down or sideways, never up.
+FLOORS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("foundation", ("thor2exp", "thor2exp.errors", "thor2exp.hashing", "thor2exp.config", "thor2exp.runinfo",
+                    "thor2exp.interrupt", "thor2exp.camera")),
+    ("building blocks", ("thor2exp.formats", "thor2exp.color", "thor2exp.geometry", "thor2exp.descriptors",
+                         "thor2exp.cache")),
+    ("frame API", ("thor2exp.describe",)),
+    ("data and renders", ("thor2exp.data", "thor2exp.render", "thor2exp.describer")),
+    ("models", ("thor2exp.models",)),
+    ("evaluation", ("thor2exp.eval",)),
+    ("experiments and robot", ("thor2exp.experiments", "thor2exp.robot", "thor2exp.recognize")),
+    ("entry points", ("thor2exp.cli", "thor2exp.testing")),
+)
+LIBRARY = {_module_name(p) for p in MODULES}
+
+
+def _floor(module: str) -> int | None:
+    """The index in FLOORS of ``module``'s floor (None: on no floor)."""
+    if module.rsplit(".", 1)[-1] == "__main__":
+        return len(FLOORS) - 1
+    best: tuple[int, int] | None = None
+    for i, (_, rooms) in enumerate(FLOORS):
+        for room in rooms:
+            if module == room or (room != "thor2exp" and module.startswith(room + ".")):
+                if best is None or len(room) > best[1]:
+                    best = (i, len(room))
+    return None if best is None else best[0]
+
+
+def _resolve(mod: str, names: list[str]) -> list[str]:
+    """The library modules an import of ``names`` from ``mod`` runs: ``from pkg import sub`` is the module
+    ``pkg.sub`` where that is one, any other name comes from ``mod`` itself (or its nearest package in the library)."""
+    subs = [f"{mod}.{n}" for n in names if f"{mod}.{n}" in LIBRARY]
+    if len(subs) < len(names) or not names:
+        subs.append(mod)
+    out = []
+    for t in subs:
+        while t not in LIBRARY and "." in t:
+            t = t.rsplit(".", 1)[0]
+        out.append(t)
+    return out
+
+
+def _import_graph() -> dict[str, dict[str, str]]:
+    """module -> {imported library module: "file:line" of the first such import}, lazy imports included."""
+    graph: dict[str, dict[str, str]] = {}
+    for p in MODULES:
+        me = _module_name(p)
+        edges = graph.setdefault(me, {})
+        for mod, names, line in _imports(p):
+            if mod.split(".")[0] != "thor2exp":
+                continue
+            for t in _resolve(mod, names):
+                if t != me:
+                    edges.setdefault(t, f"{p.relative_to(REPO)}:{line}")
+    return graph
+
+
+def _cycles(graph: dict[str, Iterable[str]]) -> list[list[str]]:
+    """The circles of ``graph``: its strongly connected components of two or more nodes, each sorted (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
 def _private(name: str) -> bool:
     return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
 
@@ -58,6 +156,26 @@ def test_the_import_walker_sees_relative_lazy_and_private_imports(tmp_path):
     fake = SRC / "render" / "fake.py"  # only its location matters for resolving relative imports
     node = ast.parse("from ..data.uwis import _x").body[0]
     assert _absolute(fake, node) == "thor2exp.data.uwis"
+    # the floor and circle rules see modules, not names: ``from pkg import sub`` is the module pkg.sub
+    assert _resolve("thor2exp", ["cache"]) == ["thor2exp.cache"]
+    assert _resolve("thor2exp.cache", ["KeyInputs"]) == ["thor2exp.cache"]
+    assert _resolve("thor2exp.cache", ["core", "KeyInputs"]) == ["thor2exp.cache.core", "thor2exp.cache"]
+    assert _resolve("thor2exp.data.frames", []) == ["thor2exp.data.frames"]
+    assert _resolve("thor2exp.geometry.crops.make_crop", []) == ["thor2exp.geometry.crops"]
+    graph = _import_graph()
+    assert "thor2exp.geometry.crops" in graph["thor2exp.data.crops"]  # a top-level import
+    assert "thor2exp.data.crop_datamodules" in graph["thor2exp.models.vit_app"]  # a lazy one, inside a function
+    assert "thor2exp.cache.core" in graph["thor2exp.cache.run"] and "thor2exp.cache" not in graph["thor2exp.cache.run"]
+
+
+def test_the_floor_and_circle_rules_can_fail():
+    assert _floor("thor2exp") == 0 and _floor("thor2exp.errors") == 0
+    assert FLOORS[_floor("thor2exp.models.vit_app")][0] == "models"
+    assert FLOORS[_floor("thor2exp.describer")][0] == FLOORS[_floor("thor2exp.data.frames")][0]
+    assert _floor("thor2exp.models.__main__") == len(FLOORS) - 1
+    assert _floor("thor2exp.newcomer") is None and _floor("thor2exp.modelsx") is None
+    assert _cycles({"a": ["b"], "b": ["c"], "c": ["a"], "d": ["a"], "e": []}) == [["a", "b", "c"]]
+    assert _cycles({"a": ["b"], "b": [], "c": ["a", "b"]}) == []
 
 
 def test_the_library_never_imports_tests_benchmarks_or_the_testing_package():
@@ -113,6 +231,48 @@ def test_render_and_data_are_independent_and_formats_depend_on_nothing():
                 assert not mod.startswith("thor2exp.render"), where
             if name.startswith("thor2exp.formats") and mod.startswith("thor2exp"):
                 assert mod.startswith(("thor2exp.formats", "thor2exp.errors")), where
+
+
+def test_every_module_is_on_a_floor_and_imports_only_down_or_sideways():
+    """docs/ARCHITECTURE.md's floors: foundation at the bottom, the experiments and the robot at the top, and no
+    import (lazy ones included) from a lower floor to a higher one."""
+    unplaced = sorted(m for m in LIBRARY if _floor(m) is None)
+    assert not unplaced, f"modules on no floor: add them to FLOORS here and to docs/ARCHITECTURE.md: {unplaced}"
+    text = (REPO / "docs" / "ARCHITECTURE.md").read_text()
+    assert [name for name, _ in FLOORS if f"| {name} |" not in text] == [], "a floor missing from the doc's table"
+    up = []
+    for module, edges in sorted(_import_graph().items()):
+        mine = _floor(module)
+        for target, where in sorted(edges.items()):
+            theirs = _floor(target)
+            if theirs is not None and theirs > mine:
+                up.append(f"{where} imports {target} (floor {theirs} {FLOORS[theirs][0]}) from floor {mine} "
+                          f"{FLOORS[mine][0]}")
+    assert not up, "imports reaching up a floor:\n" + "\n".join(up)
+
+
+def _room(module: str) -> str:
+    """The FLOORS room that places ``module``."""
+    return max((r for _, rooms in FLOORS for r in rooms
+                if module == r or (r != "thor2exp" and module.startswith(r + "."))), key=len)
+
+
+def test_the_building_blocks_import_none_of_each_other():
+    """formats, color, geometry, descriptors and cache need only the foundation (they meet in the floors above)."""
+    (blocks,) = [i for i, (name, _) in enumerate(FLOORS) if name == "building blocks"]
+    bad = [f"{where} imports {target}" for module, edges in sorted(_import_graph().items()) if _floor(module) == blocks
+           for target, where in sorted(edges.items()) if _floor(target) == blocks and _room(target) != _room(module)]
+    assert not bad, bad
+
+
+def test_no_circle_of_imports():
+    """No two modules import each other, directly or around a loop, lazily or not (a package's ``__init__`` counts
+    as the module ``pkg``; ``from pkg import sub`` as the module ``pkg.sub``)."""
+    graph = _import_graph()
+    circles = _cycles(graph)
+    lines = [f"circle {' <-> '.join(c)}: " + "; ".join(f"{graph[a][b]} imports {b}" for a in c for b in c
+                                                       if b in graph[a]) for c in circles]
+    assert not circles, "\n".join(lines)
 
 
 def _definitions(kind: type, name: str) -> list[str]:
