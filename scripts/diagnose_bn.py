@@ -1,21 +1,18 @@
-"""Why is M1 weak in the demo? Accuracy of a trained library's models with their BatchNorm running statistics as
-trained, and after re-estimating them over the training set (docs/experiments.md, "Why M1 is weak").
+"""Has every model of a trained library converged? Its accuracy in eval mode, with batch statistics and with
+recalibrated BatchNorm statistics, and the first BatchNorm's running / actual variance ratio
+(thor2exp.models.convergence; docs/experiments.md, "What THOR's schedule does to convergence").
 
     python scripts/diagnose_bn.py RUN_DIR [FAMILY [VIEW_SET]]     # RUN_DIR: a finished thor2-run job folder
+    python scripts/diagnose_bn.py RUN_DIR --recompute             # measure again instead of reading model.json
 
-(with the THOR2EXP_OUTPUTS of that run: its config's paths are resolved again).
-
-Nothing is written: the models are loaded, evaluated in eval mode on their training and validation split, then each
-BatchNorm's running mean / variance is replaced by the plain average over the whole training split (eval-mode
-dropout, ``momentum=None``) and the model is evaluated again. It also prints, for the first BatchNorm, the ratio of
-the running variance to the variance of the training split's pre-activations (1 = converged).
+(with the THOR2EXP_OUTPUTS of that run: its config's paths are resolved again). Nothing is written. By default the
+figures thor2-train recorded in each model.json are printed; a model trained before they were recorded (or
+``--recompute``) is measured again on its training / validation split with the same code.
 """
 
 from __future__ import annotations
 
 import sys
-
-import torch
 
 
 def main(argv: list[str]) -> int:
@@ -27,6 +24,8 @@ def main(argv: list[str]) -> int:
 
     from thor2exp.models.library import ModelLibrary
 
+    recompute = "--recompute" in argv
+    argv = [a for a in argv if a != "--recompute"]
     run = Path(argv[0])
     cfg = OmegaConf.to_container(OmegaConf.create(yaml.safe_load((run / ".hydra" / "config.yaml").read_text())),
                                  resolve=True)
@@ -34,26 +33,28 @@ def main(argv: list[str]) -> int:
     families = [argv[1]] if len(argv) > 1 else ["m1", "m2"]
     view_sets = [argv[2]] if len(argv) > 2 else ["front", "side", "top"]
     library = ModelLibrary.load(summary["library"]["dir"])
-    print("family view_set L | acc train/val as trained | acc train/val re-estimated BN | running var / var (BN 1)")
+    print("model | steps | val acc eval / batch / recalibrated BN | train acc eval / recalibrated | BN1 running/actual "
+          "var | verdict")
     for fam in families:
         for vs in view_sets:
-            data = _data(fam, vs, cfg)
-            xt, yt = data.datamodule.train_set.__getitems__(list(range(len(data.datamodule.train_set))))
-            xv, yv = data.datamodule.val_set.__getitems__(list(range(len(data.datamodule.val_set))))
-            for key in sorted(k for k in library if k[0] == fam and k[1] == vs):
-                m = library[key].model
-                d = key[2] * data.per_layer_dim
-                m.eval()
-                acc = lambda x, y: _accuracy(m, x[:, :d], y)
-                before = (acc(xt, yt), acc(xv, yv))
-                with torch.no_grad():
-                    pre = m.linears[0](xt[:, :d])
-                ratio = float((m.norms[0].running_var / pre.var(0, unbiased=False).clamp_min(1e-30)).median())
-                _reestimate(m, xt[:, :d])
-                after = (acc(xt, yt), acc(xv, yv))
-                print(f"{fam} {vs:<5} L{key[2]} | {100 * before[0]:5.1f} / {100 * before[1]:5.1f} | "
-                      f"{100 * after[0]:5.1f} / {100 * after[1]:5.1f} | {ratio:.3g}")
+            keys = sorted(k for k in library if k[0] == fam and k[1] == vs)
+            data = None
+            for key in keys:
+                lm = library[key]
+                conv = lm.info.get("convergence")
+                if conv is None or recompute:
+                    data = data or _data(fam, vs, cfg)
+                    conv = _measure(lm.model, data, key[2], int(lm.info.get("batch_size", 32)))
+                a = conv["accuracy"]
+                print(f"{fam}/{vs}/L{key[2]} | {lm.info.get('steps', '?')} | {_p(a['val']['eval'])} / "
+                      f"{_p(a['val']['batch'])} / {_p(a['val']['recalibrated'])} | {_p(a['train']['eval'])} / "
+                      f"{_p(a['train']['recalibrated'])} | {conv['bn_ratio']:.3g} | "
+                      + ("NOT CONVERGED: " + "; ".join(conv["reasons"]) if conv["not_converged"] else "converged"))
     return 0
+
+
+def _p(x) -> str:
+    return "  n/a" if x is None else f"{100 * x:5.1f}"
 
 
 def _data(fam, vs, cfg):
@@ -66,25 +67,24 @@ def _data(fam, vs, cfg):
                         count=False)
 
 
-def _accuracy(model, x, y) -> float:
-    with torch.no_grad():
-        return float((model(x).argmax(1) == y).float().mean())
+def _measure(model, data, layers: int, batch_size: int):
+    import torch
 
+    from thor2exp.models.convergence import convergence_report
 
-def _reestimate(model, x):
-    """Running statistics = the average over ``x`` (BN in train mode with momentum None, dropout off)."""
-    norms = [*model.norms] + ([model.out_norm] if model.out_norm is not None else [])
-    saved = [bn.momentum for bn in norms]
-    for bn in norms:
-        bn.reset_running_stats()
-        bn.momentum = None
-        bn.train()
+    d = int(layers) * data.per_layer_dim
+    dm = data.datamodule
+
+    def rows(ds):
+        def get(pos):
+            x, y = ds.__getitems__(pos)
+            return x[:, :d].contiguous(), y
+        return get
+
     with torch.no_grad():
-        for i in range(0, len(x), 64):
-            model(x[i:i + 64])
-    for bn, mom in zip(norms, saved):
-        bn.momentum = mom
-    model.eval()
+        report, _ = convergence_report(model, (rows(dm.train_set), len(dm.train_set)),
+                                       (rows(dm.val_set), len(dm.val_set)), batch_size=batch_size)
+    return report
 
 
 if __name__ == "__main__":

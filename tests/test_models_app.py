@@ -205,6 +205,7 @@ def _env(tmp_path: Path) -> dict[str, str]:
     return env
 
 
+@pytest.mark.slow  # ~7 s: SIGKILL + resume; resume equality stays default (test_resume_is_bit_identical_...)
 def test_killed_run_resumes_from_its_checkpoint(lib, tmp_path):
     over = base_overrides(lib, tmp_path, "family=m1", "view_set=top", "layers=[1]", "train.epochs=15",
                           "logger=csv")
@@ -242,6 +243,7 @@ print("@@CALLS@@" + json.dumps(calls))
 '''
 
 
+@pytest.mark.slow  # ~9 s: wandb offline start-up (CI runs it)
 def test_wandb_logger_is_offline_inside_the_run_folder_and_opens_no_network_socket(lib, tmp_path):
     script = tmp_path / "wb.py"
     script.write_text(_WANDB_SCRIPT)
@@ -322,6 +324,7 @@ def _named_checkpoints(line: str, lib_dir: Path) -> list[Path]:
     return [lib_dir / m for m in re.findall(r"(\S+/_work/\S+/last\.ckpt)", line)]
 
 
+@pytest.mark.slow  # ~15 s: two subprocess trainings (CI runs it)
 def test_sigterm_and_sigint_ignored_at_start_exit_143_130_with_one_line(lib, tmp_path):
     """jobs=1: SIGTERM -> 143, SIGINT -> 130 (in a run started with SIGINT ignored, as `nohup ... &` does: the app
     installs its handler itself), one line naming the kept checkpoint, nothing else on screen."""
@@ -349,6 +352,7 @@ def test_sigterm_and_sigint_ignored_at_start_exit_143_130_with_one_line(lib, tmp
         assert not list((tmp_path / "library").rglob("*tmp*")) and not (ckpt.parent / ".lock").exists()
 
 
+@pytest.mark.slow  # ~37 s: SIGTERM to the main PID with jobs=2 + bit-identical rerun (CI runs it; Ctrl-C with jobs=2 stays default)
 def test_sigterm_to_the_main_pid_stops_every_worker_and_the_rerun_resumes_bit_identically(lib, tmp_path,
                                                                                             monkeypatch):
     """jobs=2: SIGTERM to the main process alone (not its group) -> 143 within 20 s, no worker left; the line names
@@ -360,7 +364,14 @@ def test_sigterm_to_the_main_pid_stops_every_worker_and_the_rerun_resumes_bit_id
 
     over = ["family=m1", "view_set=[front,top]", "layers=[1,2]", "train.epochs=30"]
     ref = tmp_path / "ref"
-    run_train(compose_cfg(base_overrides(lib, ref, *over)), ref / "run")
+    # the reference trains in this process with the thread count the rerun's workers get (OMP_NUM_THREADS unset:
+    # max(1, cores // 2)): float results depend on the thread count, so only equal counts can give equal weights
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, available_cores() // 2))
+    try:
+        run_train(compose_cfg(base_overrides(lib, ref, *over)), ref / "run")
+    finally:
+        torch.set_num_threads(threads)
     cfg = base_overrides(lib, tmp_path, *over, "jobs=2")
     lib_dir = tmp_path / "library"
     proc = subprocess.Popen(_train_cmd(cfg), env=_env(tmp_path), cwd=ROOT, stdout=subprocess.PIPE,

@@ -212,6 +212,7 @@ def test_onnx_export_and_backend(setup, frames, rec, tmp_path):  # noqa: F811
     assert np.allclose([r.probability for r in got], [r.probability for r in ref], atol=1e-5)
 
 
+@pytest.mark.slow  # ~10 s: SIGINT to thor2-recognize (CI runs it; the app's subprocess test stays default)
 def test_recognize_app_sigint_keeps_written_frames(setup, tmp_path):  # noqa: F811
     import json
     import subprocess

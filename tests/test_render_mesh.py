@@ -208,12 +208,15 @@ def test_shared_meshes_manifest_in_conf(shared_meshes):
 
     from conftest import DEFAULT_SHARED
 
+    import yaml
+
     man = Path(__file__).resolve().parents[1] / "conf" / "render" / "manifests" / "shared_meshes.yaml"
-    specs = load_mesh_manifest(man)
-    # the manifest points at the default location (<repo>/../shared); compare mesh folders by name so that a
-    # THOR2EXP_SHARED copy elsewhere is checked too
+    # the manifest points at the default location (<repo>/../shared); compare mesh paths by name so that a
+    # THOR2EXP_SHARED copy elsewhere is checked too (load_mesh_manifest itself needs the files where it points)
+    listed = {Path(o["path"]) for o in yaml.safe_load(man.read_text())["objects"]}
     have = {p.relative_to(shared_meshes) for p in shared_meshes.glob("*/textured.obj")}
-    assert specs and {s.path.relative_to(s.path.parents[1]) for s in specs} <= have
+    assert listed and listed <= have
     if shared_meshes.resolve() == (DEFAULT_SHARED / "assets" / "meshes").resolve():
+        specs = load_mesh_manifest(man)
         assert {s.path.resolve() for s in specs} <= {p.resolve() for p in shared_meshes.glob("*/textured.obj")}
         assert all(s.path.is_file() for s in specs)

@@ -202,6 +202,7 @@ def _train_group_safely(data: LibraryData, layers: list[int], c: Mapping[str, An
 def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run_dir: Path, lib_dir: Path,
                  report: Callable[[int, int], None] | None) -> list[dict[str, Any]]:
     import lightning as L
+    import torch
 
     family, view_set, seed = data.family, data.view_set, int(c["seed"])
     name = _run_name(layers)
@@ -272,7 +273,10 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
                     "trained_with": list(layers), "seconds": round(seconds, 3), "nonfinite_replaced": data.nonfinite,
                     "samples": {"train": len(data.datamodule.train_set), "val": len(data.datamodule.val_set)},
                     "convergence": conv, "history": module.history[i],
-                    "steps": int(trainer.global_step)}
+                    "steps": int(trainer.global_step),
+                    # the float results depend on it (BLAS blocking): the same seed, recipe AND thread count give
+                    # the same weights bit for bit (docs/models.md)
+                    "torch_threads": int(torch.get_num_threads())}
             info["recipe"] = model_recipe(data, v, c)
             info["recipe_key"] = recipe_key(info["recipe"])
             save_model(model_dir(lib_dir, family, view_set, v), module.final_state(v), info,
