@@ -569,18 +569,8 @@ def _format_summary(s: Mapping[str, Any]) -> str:
                      f"skipped {j['skipped'] or '-'}  samples {j['samples']} (missing {j['missing_samples']}), "
                      f"non-finite values replaced "
                      f"{'(not counted: nothing to train)' if j['nonfinite_replaced'] is None else j['nonfinite_replaced']}")
-    for t in s["trained"]:
-        m = t["metrics"]
-        acc = m.get("val/acc")
-        conv = t.get("convergence") or {}
-        a = conv.get("accuracy") or {}
-        extra = ""
-        if conv:
-            extra = (f"; eval mode train / val {_pct(a['train']['eval'])} / {_pct(a['val']['eval'])}, recalibrated BN "
-                     f"val {_pct(a['val']['recalibrated'])}, BN1 variance ratio {conv['bn_ratio']:.3g}"
-                     + ("  NOT CONVERGED" if conv["not_converged"] else ""))
-        lines.append(f"  {t['family']}/{t['view_set']}/L{t['layers']}: val/acc "
-                     f"{'n/a' if acc is None else f'{100 * acc:.2f} %'}{extra}")
+    # each trained group's line (its models' eval-mode validation accuracy, the verdict) was printed as it finished;
+    # every model's figures are in train_summary.json ("models") and its model.json
     conv = dict(s["convergence"], models=s.get("models", []))
     lines += ["  " + ln for ln in format_not_converged(conv)]
     if s.get("learning_curves"):
