@@ -313,10 +313,7 @@ def test_a_full_disk_under_the_run_folder(views, tmp_path, small_disk):
 UNGUARDED_OK = {
     ("aggregate.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
     ("color/plot.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
-    ("eval/outputs.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
-    ("eval/fusion_study.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
     ("eval/validation.py", "savez"): "into a BytesIO, then atomic_write_bytes",
-    ("models/curves.py", "savefig"): "into a BytesIO, then atomic_write_bytes",
     ("color/network.py", "save"): "get_or_build calls ColorNetwork.save, which guards itself",
     ("describer.py", "fdopen"): "the RAM file of a shipped frame: a full /dev/shm falls back to pickling the frame",
     ("recognize_app.py", "open"): "predictions.jsonl is appended by append_line, which guards each line",

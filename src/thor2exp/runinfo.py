@@ -44,6 +44,20 @@ def git_commit(repo: Path | None = None) -> dict[str, Any]:
         return {"commit": None, "dirty": None}
 
 
+def save_png(fig: Any, path: str | Path, dpi: int = 100) -> Path:
+    """Write a matplotlib figure to ``path`` as PNG through :func:`atomic_write_bytes` and close it. The PNG carries
+    no software / time metadata, so the same figure gives the same bytes."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, metadata={"Software": None})
+    plt.close(fig)
+    atomic_write_bytes(Path(path), buf.getvalue())
+    return Path(path)
+
+
 def atomic_write_bytes(path: Path, data: bytes, unchanged_ok: bool = False) -> bool:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace`` (no torn files on a crash).
 

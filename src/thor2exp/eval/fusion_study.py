@@ -37,7 +37,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..errors import Thor2Error
-from ..runinfo import atomic_write_bytes, atomic_write_text
+from ..runinfo import atomic_write_text, save_png
 from .metrics import mcnemar_exact
 
 __all__ = ["RULE_ORDER", "RULE_NAMES", "StudyError", "EvalRun", "Study", "collect_runs", "build_study", "to_markdown",
@@ -384,11 +384,7 @@ def plot_study(study: Study, path: Path) -> Path:
     ax.set_title(f"fusion rules, {study.experiment or ''} ({len(study.replicates)} replicate(s))", fontsize=9)
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
-    plt.close(fig)
-    atomic_write_bytes(Path(path), buf.getvalue())
-    return Path(path)
+    return save_png(fig, path)
 
 
 def write_study(study: Study, out_dir: str | Path, plot: bool = True) -> dict[str, str]:

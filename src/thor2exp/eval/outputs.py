@@ -15,7 +15,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..runinfo import atomic_write_bytes, atomic_write_text
+from ..runinfo import atomic_write_text, save_png
 from .decision import FAMILIES, PATHS, VIEW_SETS
 from .evaluate import EXTERNAL_METHODS, EvalResult
 
@@ -179,13 +179,7 @@ def format_fusion(doc: Mapping[str, Any]) -> list[str]:
 # figures (matplotlib Agg; PNG metadata without version / time, so same inputs -> same bytes)
 
 def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
-    plt.close(fig)
-    atomic_write_bytes(Path(path), buf.getvalue())
-    return Path(path)
+    return save_png(fig, path)
 
 
 def _plt():

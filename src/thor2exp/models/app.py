@@ -28,7 +28,6 @@ import functools
 import json
 import logging
 import os
-import shutil
 import signal
 import time
 from pathlib import Path
@@ -420,9 +419,9 @@ def _train_parallel(work: list[tuple[LibraryData, list[int]]], c: Mapping[str, A
         pool.shutdown(wait=False, cancel_futures=True)
         stop_workers()  # the other group's worker must not train on after a failure (its checkpoint stays)
         if isinstance(e, BrokenProcessPool):
-            raise TrainingInterrupted(f"a training worker process ended without a result (killed by a signal or "
-                                      f"out of memory?); the other one was stopped, every finished model and "
-                                      f"checkpoint is kept: rerun the same command to resume") from e
+            raise TrainingInterrupted("a training worker process ended without a result (killed by a signal or "
+                                      "out of memory?); the other one was stopped, every finished model and "
+                                      "checkpoint is kept: rerun the same command to resume") from e
         raise
     finally:
         pump.close()

@@ -30,6 +30,7 @@ import torch
 from lightning.fabric.plugins import TorchCheckpointIO
 from lightning.pytorch.callbacks import Checkpoint
 
+from ..cache.units import pid_alive
 from ..errors import ConfigError, DiskFullError, is_disk_full
 
 __all__ = ["AtomicCheckpointIO", "epoch_checkpoint", "write_atomically", "group_lock", "remove_stale_temps",
@@ -134,16 +135,6 @@ def epoch_checkpoint(path: str | Path, every: int, extra: dict[str, Any] | None 
     return EpochCheckpoint()
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def remove_stale_temps(folder: str | Path) -> list[Path]:
     """Delete the temporary files (``.<name>.tmp-<pid>``, and Lightning's ``<name>.tmp``) in ``folder`` whose
     writer is gone; returns what was removed. Call it holding :func:`group_lock`."""
@@ -156,7 +147,7 @@ def remove_stale_temps(folder: str | Path) -> list[Path]:
         stale = False
         if name.startswith(".") and TEMP_MARK in name:
             pid = name.rsplit(TEMP_MARK, 1)[1]
-            stale = not pid.isdigit() or (int(pid) != os.getpid() and not _pid_alive(int(pid)))
+            stale = not pid.isdigit() or (int(pid) != os.getpid() and not pid_alive(int(pid)))
         elif name.endswith(".ckpt.tmp"):  # written by earlier versions through Lightning's writer
             stale = True
         if stale and p.is_file():

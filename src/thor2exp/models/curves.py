@@ -6,11 +6,10 @@ they describe every model of a library, whether this run trained it or reused it
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from ..runinfo import atomic_write_bytes
+from ..runinfo import save_png
 
 __all__ = ["convergence_table", "plot_learning_curves", "format_not_converged"]
 
@@ -94,8 +93,4 @@ def plot_learning_curves(infos: Sequence[Mapping[str, Any]], path: str | Path, t
     fig.suptitle(title or "learning curves: eval-mode validation accuracy per epoch (dashed: not converged)",
                  fontsize=10)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
-    plt.close(fig)
-    atomic_write_bytes(Path(path), buf.getvalue())
-    return Path(path)
+    return save_png(fig, path)
