@@ -28,7 +28,6 @@ import functools
 import json
 import logging
 import os
-import shutil
 import signal
 import time
 from pathlib import Path
@@ -202,6 +201,7 @@ def _train_group_safely(data: LibraryData, layers: list[int], c: Mapping[str, An
 def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run_dir: Path, lib_dir: Path,
                  report: Callable[[int, int], None] | None) -> list[dict[str, Any]]:
     import lightning as L
+    import torch
 
     family, view_set, seed = data.family, data.view_set, int(c["seed"])
     name = _run_name(layers)
@@ -272,7 +272,10 @@ def _train_group(data: LibraryData, layers: list[int], c: Mapping[str, Any], run
                     "trained_with": list(layers), "seconds": round(seconds, 3), "nonfinite_replaced": data.nonfinite,
                     "samples": {"train": len(data.datamodule.train_set), "val": len(data.datamodule.val_set)},
                     "convergence": conv, "history": module.history[i],
-                    "steps": int(trainer.global_step)}
+                    "steps": int(trainer.global_step),
+                    # the float results depend on it (BLAS blocking): the same seed, recipe AND thread count give
+                    # the same weights bit for bit (docs/models.md)
+                    "torch_threads": int(torch.get_num_threads())}
             info["recipe"] = model_recipe(data, v, c)
             info["recipe_key"] = recipe_key(info["recipe"])
             save_model(model_dir(lib_dir, family, view_set, v), module.final_state(v), info,
@@ -416,9 +419,9 @@ def _train_parallel(work: list[tuple[LibraryData, list[int]]], c: Mapping[str, A
         pool.shutdown(wait=False, cancel_futures=True)
         stop_workers()  # the other group's worker must not train on after a failure (its checkpoint stays)
         if isinstance(e, BrokenProcessPool):
-            raise TrainingInterrupted(f"a training worker process ended without a result (killed by a signal or "
-                                      f"out of memory?); the other one was stopped, every finished model and "
-                                      f"checkpoint is kept: rerun the same command to resume") from e
+            raise TrainingInterrupted("a training worker process ended without a result (killed by a signal or "
+                                      "out of memory?); the other one was stopped, every finished model and "
+                                      "checkpoint is kept: rerun the same command to resume") from e
         raise
     finally:
         pump.close()
@@ -565,18 +568,8 @@ def _format_summary(s: Mapping[str, Any]) -> str:
                      f"skipped {j['skipped'] or '-'}  samples {j['samples']} (missing {j['missing_samples']}), "
                      f"non-finite values replaced "
                      f"{'(not counted: nothing to train)' if j['nonfinite_replaced'] is None else j['nonfinite_replaced']}")
-    for t in s["trained"]:
-        m = t["metrics"]
-        acc = m.get("val/acc")
-        conv = t.get("convergence") or {}
-        a = conv.get("accuracy") or {}
-        extra = ""
-        if conv:
-            extra = (f"; eval mode train / val {_pct(a['train']['eval'])} / {_pct(a['val']['eval'])}, recalibrated BN "
-                     f"val {_pct(a['val']['recalibrated'])}, BN1 variance ratio {conv['bn_ratio']:.3g}"
-                     + ("  NOT CONVERGED" if conv["not_converged"] else ""))
-        lines.append(f"  {t['family']}/{t['view_set']}/L{t['layers']}: val/acc "
-                     f"{'n/a' if acc is None else f'{100 * acc:.2f} %'}{extra}")
+    # each trained group's line (its models' eval-mode validation accuracy, the verdict) was printed as it finished;
+    # every model's figures are in train_summary.json ("models") and its model.json
     conv = dict(s["convergence"], models=s.get("models", []))
     lines += ["  " + ln for ln in format_not_converged(conv)]
     if s.get("learning_curves"):
