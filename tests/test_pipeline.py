@@ -14,7 +14,7 @@ from thor2exp.errors import ConfigError
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 #: the thor2-run experiments (conf/experiment/ also holds thor2-vit's vit_*.yaml, diffs over vit_app.yaml)
-EXPERIMENTS = ("demo", "smoke", "uwis_table2", "ocid_table1", "custom")
+EXPERIMENTS = ("demo", "demo_quick", "smoke", "uwis_table2", "ocid_table1", "custom")
 
 
 def _compose(overrides: list[str]):
@@ -32,8 +32,15 @@ def test_every_experiment_composes(name):
 
     cfg = _compose([f"experiment={name}", "seed=7"])
     assert cfg.experiment == name and cfg.seed == 7
-    if name in ("demo", "smoke"):
+    if name in ("demo", "demo_quick", "smoke"):
         assert cfg.dataset.root.endswith("scenes") and cfg.render_job == "both"
+    if name == "demo":  # THOR's schedule (issue 20): batch 32, 100 epochs, lr 1e-2 -> 1e-3 after epoch 50, last epoch
+        assert (cfg.train.epochs, cfg.train.lr, cfg.train.lr_decayed, cfg.train.decay_after_epoch, cfg.train.weights,
+                cfg.train_stage.batch_size) == (100, 0.01, 0.001, 50, "last", 32)
+        assert cfg.vit.enabled and any("THOR's training schedule" in n for n in cfg.experiment_notes)
+    if name == "demo_quick":  # the old reduced recipe, labelled unconverged in every printout
+        assert (cfg.train.epochs, cfg.train_stage.batch_size) == (10, 64)
+        assert any("UNCONVERGED" in n for n in cfg.experiment_notes)
     plain = OmegaConf.to_container(cfg, resolve=False)
     assert set(plain) >= {"render", "train", "eval", "dataset", "train_stage", "eval_stage"}
     if name in ("uwis_table2", "ocid_table1"):
