@@ -1,5 +1,5 @@
 # thor2-run: the composed THOR2 pipeline (docs/experiments.md). Experiments are `# @package _global_` diffs:
-#   thor2-run experiment=demo                                   # the demo (reduced recipe, procedural objects)
+#   thor2-run experiment=demo                                   # the demo (THOR's schedule, reduced data, procedural objects)
 #   thor2-run -m experiment=smoke seed=1,2                      # a seed sweep; thor2-aggregate <sweep dir>
 #   thor2-run -m experiment=demo seed=2019,2020,2021,2022,2023 ablation=thor2,fusion_per_set
 # Stages: colour network -> training views (render) -> descriptor caches -> M1/M2 library -> [RGB-D ViT, vit.enabled]
