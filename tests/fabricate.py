@@ -242,3 +242,8 @@ def make_ycb_tree(root: Path, objects: Sequence[tuple[str, str, int]] = (("025_m
     (root / "manifest.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
     out["frame_ids"] = sorted(out["arrays"])
     return out
+
+
+def markdown_cells(text: str) -> set[str]:
+    """Every cell of every markdown table in ``text``, stripped (the printed tables pad their columns)."""
+    return {c.strip() for line in text.splitlines() if line.startswith("|") for c in line.strip().strip("|").split("|")}

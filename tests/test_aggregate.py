@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -13,8 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-import re
-
+from fabricate import markdown_cells
 from thor2exp.experiments.aggregate import (IncomparableRuns, build_table, collect, main, paper_view, to_latex,
                                             to_markdown, write_table)
 
@@ -132,9 +132,10 @@ def test_a_real_two_seed_smoke_multirun_aggregates(tmp_path):
     agg = subprocess.run([sys.executable, "-c", "from thor2exp.cli import aggregate; aggregate()", str(sweep)],
                          env=env, capture_output=True, text=True, timeout=300)
     assert agg.returncode == 0, agg.stderr
-    assert "| THOR2 |" in agg.stdout and "±" in agg.stdout and "seeds [1, 2]" in agg.stdout
+    cells = markdown_cells(agg.stdout)
+    assert {"THOR", "THOR2", "All"} <= cells and "±" in agg.stdout and "seeds [1, 2]" in agg.stdout
     # the smoke experiment's minimal ViT stage gives its row and the footer's warning
-    assert "| ViT |" in agg.stdout and "not the paper's pretrained ViT-B/16" in agg.stdout
+    assert "ViT" in cells and "not the paper's pretrained ViT-B/16" in agg.stdout
     assert (sweep / "table.png").stat().st_size > 0
 
 

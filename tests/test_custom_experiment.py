@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 import yaml
 
+from fabricate import markdown_cells
+
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = (("soap", "kitchen"), ("stapler_1", "tools"), ("toothpaste_1", "kitchen"))
 #: the tutorial's reduced run: a 90° x 40° sphere at 320 x 240 (20 views per object), 1 epoch, 2 scene frames at
@@ -142,4 +144,4 @@ def test_custom_experiment_sweeps_seeds_and_aggregates(shared_meshes, tmp_path):
                           "--no-plot"], capture_output=True, text=True, env=_env(tmp_path), cwd=tmp_path, timeout=120)
     assert agg.returncode == 0, agg.stderr[-2000:]
     assert "mean ± std over seeds [1, 2] (experiment custom)" in agg.stdout
-    assert all(f"| {m} |" in agg.stdout for m in ("THOR", "M2 only", "THOR2"))
+    assert {"THOR", "M2 only", "THOR2"} <= markdown_cells(agg.stdout)

@@ -256,8 +256,9 @@ def small_disk(tmp_path):
 
 
 def test_prepare_on_a_real_full_disk(views, tmp_path, small_disk):
-    """The issue's case: the descriptor cache on an 8 MB disk (here 512 KiB for a smaller data set)."""
-    disk = small_disk(512)
+    """The issue's case: the descriptor cache on an 8 MB disk (here 1200 KiB for a smaller data set: its 4 units
+    take 488 KiB each, so with 2 workers writing at once the first always fits and the third never does)."""
+    disk = small_disk(1200)
     r = thor2("thor2-prepare", [f"dataset.root={views}", f"cache_dir={disk / 'cache'}", "~colornet",
                                 "progress=false", "workers=2"], tmp_path)
     lines = r.stderr.strip().splitlines()
@@ -268,6 +269,12 @@ def test_prepare_on_a_real_full_disk(views, tmp_path, small_disk):
     # freeing space and rerunning resumes: the units written before the failure are reused
     done = sorted(p.name for p in disk.glob("cache/*/*/units/*"))
     assert done, "some units fit before the disk was full"
+    grown = subprocess.run(["mount", "-o", "remount,size=4096k", str(disk)], capture_output=True, text=True)
+    assert grown.returncode == 0, grown.stderr
+    r = thor2("thor2-prepare", [f"dataset.root={views}", f"cache_dir={disk / 'cache'}", "~colornet",
+                                "progress=false", "workers=2"], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"units        4 (computed {4 - len(done)}, reused {len(done)}," in r.stdout, r.stdout
 
 
 @pytest.mark.slow

@@ -201,21 +201,3 @@ def test_inference_imports_do_not_load_lightning():
             "from thor2exp.models import TrainParams; assert 'lightning' in sys.modules; print('ok')")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-1500:]
-
-
-def test_diagnose_bn_reestimates_the_running_statistics_as_plain_averages():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("diagnose_bn", Path(__file__).resolve().parents[1] / "scripts" /
-                                                  "diagnose_bn.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    m = ThorMLP(32, 3, seed=1)
-    x = torch.rand(64, 32) * 1e-3             # one batch of tiny inputs (a momentum-0.01 running var stays ~1)
-    m.eval()
-    mod._reestimate(m, x)
-    with torch.no_grad():
-        pre = m.linears[0](x)
-    assert torch.allclose(m.norms[0].running_mean, pre.mean(0), rtol=1e-4, atol=1e-9)
-    assert torch.allclose(m.norms[0].running_var, pre.var(0, unbiased=True), rtol=1e-3, atol=1e-12)
-    assert m.norms[0].momentum == 0.01 and not m.training

@@ -151,3 +151,32 @@ def test_thor2_train_records_convergence_curves_and_recalibrated_statistics(lib,
         assert not torch.equal(dict(trained.named_buffers())[k], v)
     # the weights themselves are the same in both
     assert torch.equal(trained.linears[0].weight, recal.linears[0].weight)
+
+
+def test_diagnose_bn_script_prints_what_thor2_train_recorded(lib, tmp_path):
+    """scripts/diagnose_bn.py as a user runs it on a finished job folder: one line per model with the figures
+    model.json holds (no recompute)."""
+    import subprocess
+    import sys
+
+    over = base_overrides(lib, tmp_path, "family=m1", "view_set=front", "train.epochs=2")
+    s = run_train(compose_cfg(over), tmp_path / "run")
+    job = tmp_path / "job"
+    (job / ".hydra").mkdir(parents=True)
+    (job / ".hydra" / "config.yaml").write_text("seed: 1\n")
+    (job / "run_summary.json").write_text(json.dumps({"library": {"dir": str(tmp_path / "library")}}))
+    script = Path(__file__).resolve().parents[1] / "scripts" / "diagnose_bn.py"
+    p = subprocess.run([sys.executable, str(script), str(job), "m1", "front"], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows = [ln for ln in p.stdout.splitlines() if ln.startswith("m1/front/L")]
+    assert len(rows) == len(s["trained"]) >= 1
+    info = json.loads((tmp_path / "library" / "m1" / "front" / "L1" / "model.json").read_text())
+    conv = info["convergence"]
+    (row,) = [r for r in rows if r.startswith("m1/front/L1 |")]
+    cells = [c.strip() for c in row.split("|")]
+    assert cells[1] == str(info["steps"])
+    assert [float(v) for v in cells[2].split("/")] == [round(100 * conv["accuracy"]["val"][k], 1)
+                                                       for k in ("eval", "batch", "recalibrated")]
+    assert cells[4] == f"{conv['bn_ratio']:.3g}"
+    assert cells[5] == ("converged" if not conv["not_converged"] else "NOT CONVERGED: " + "; ".join(conv["reasons"]))
