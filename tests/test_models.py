@@ -191,13 +191,30 @@ def test_best_weights_option_keeps_the_best_epoch():
 
 
 def test_inference_imports_do_not_load_lightning():
-    """thor2exp.models for inference and the crop stages (crop workers) do not import Lightning; the training names
-    still resolve."""
+    """thor2exp.models for inference, the crop stages (crop workers) and thor2-prepare's app with its parameter
+    helpers (data.preparing) do not import Lightning; the training names still resolve."""
     import subprocess
     import sys
 
     code = ("import sys, thor2exp.data.crops, thor2exp.models.library, thor2exp.models.mlp; "
+            "from thor2exp.data.preparing import describe_params; describe_params({}); "
             "assert 'lightning' not in sys.modules, 'lightning imported'; "
             "from thor2exp.models import TrainParams; assert 'lightning' in sys.modules; print('ok')")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-1500:]
+
+
+def test_thor2_prepare_does_not_import_lightning(tmp_path):
+    """The descriptor app as a user runs it (here up to its missing-folder error, after the config is built)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import atexit, sys; atexit.register(lambda: print('lightning' in sys.modules)); "
+            "from thor2exp.cli import prepare; sys.argv = ['thor2-prepare', 'dataset.root=missing', '~colornet']; "
+            "prepare()")
+    env = dict(os.environ, THOR2EXP_OUTPUTS=str(tmp_path / "out"))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                          env=env)
+    assert proc.returncode == 2 and "synthetic view library folder is missing" in proc.stderr, proc.stderr[-1500:]
+    assert proc.stdout.strip().splitlines()[-1] == "False", "thor2-prepare imported Lightning"

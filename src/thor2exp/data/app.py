@@ -90,7 +90,7 @@ def stage_from_config(dataset: Mapping[str, Any], descriptor: Mapping[str, Any] 
                       strict: bool = False, frames_per_unit: int | None = 64):
     """The cache stage for a dataset config: the synthetic view library -> ``SyntheticDescriptorStage``
     (all views, every flip), any frame dataset -> ``FrameDescriptorStage``."""
-    from .datamodules import colornet_dir, colornet_params, describe_params
+    from .preparing import colornet_dir, colornet_params, describe_params
     from .stages import FrameDescriptorStage, SyntheticDescriptorStage
 
     dataset = dict(to_plain(dataset) or {})
@@ -118,7 +118,7 @@ def run_prepare(cfg: Any, run_dir: str | Path) -> dict[str, Any]:
     Returns the summary (also written to ``<run_dir>/prepare_summary.json``): the entries prepared (the
     colour network and the descriptor entry), descriptors, skipped objects by reason, seconds.
     """
-    from .datamodules import prepare_stage
+    from .preparing import prepare_stage
     from .stages import excluded_objects, skip_examples
 
     t0 = time.perf_counter()

@@ -25,7 +25,7 @@ __all__ = ["CropDataModule", "CropEvalDataModule"]
 
 def _prepare(stage, cache_dir, workers, progress):
     from .. import cache as cache_mod
-    from .datamodules import check_strict
+    from .preparing import check_strict
 
     report = cache_mod.prepare(stage, cache_dir, workers=workers, progress=progress)
     check_strict(stage, report.path)

@@ -213,7 +213,7 @@ class Recognizer:
         1: a frame's passes have a few rows each, where torch's own threads only add synchronisation; measured in
         docs/recognize.md), None leaves torch's setting alone.
         """
-        from ..data.datamodules import describe_params
+        from ..data.preparing import describe_params
         from ..describer import FrameDescriber
         from ..eval.evaluate import EvalParams
         from ..eval.library import (LibraryPredictor, descriptor_key_of, library_dimensions, library_keys,
