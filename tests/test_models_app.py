@@ -123,8 +123,17 @@ def test_group_through_the_app_equals_one_model_at_a_time(lib, tmp_path):
 
 def test_groups_trained_in_parallel_processes_equal_the_sequential_run(lib, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
+    from thor2exp.models.workers import thread_plan
+
     over = ("family=[m1,m2]", "view_set=front", "layers=[1,2]")
-    sa = run_train(compose_cfg(base_overrides(lib, a, *over, "jobs=1")), a / "run")
+    # float results depend on the thread count: the sequential run uses the workers' count (with or without
+    # OMP_NUM_THREADS in the environment)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(thread_plan(2)["threads"])
+    try:
+        sa = run_train(compose_cfg(base_overrides(lib, a, *over, "jobs=1")), a / "run")
+    finally:
+        torch.set_num_threads(threads)
     sb = run_train(compose_cfg(base_overrides(lib, b, *over, "jobs=2")), b / "run")
     assert [(t["family"], t["layers"]) for t in sb["trained"]] == [(t["family"], t["layers"]) for t in sa["trained"]]
     for fam in ("m1", "m2"):
@@ -563,6 +572,11 @@ def test_weights_checksum_json_shape_and_file_modes(lib, tmp_path):
     for load in (lambda: load_model(folder), lambda: ModelLibrary.load(tmp_path / "library")):
         with pytest.raises(DatasetError, match=r"weights.safetensors: SHA-256 .* differs .*model.json"):
             load()
+    # a rerun of the same recipe into that library does not reuse the changed model: it names the file
+    with pytest.raises(DatasetError, match=r"L1/(weights|bn_recalibrated).safetensors: SHA-256 .* differs .*"
+                                           r"train the model again"):
+        run_train(compose_cfg(base_overrides(lib, tmp_path, "family=m1", "view_set=side", "layers=[1]")),
+                  tmp_path / "run2")
     mj.write_text("[1, 2]")
     with pytest.raises(ConfigError, match=r"model.json: holds a JSON list, not the object"):
         load_model(folder)

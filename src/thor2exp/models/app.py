@@ -41,7 +41,8 @@ from .checkpoint import AtomicCheckpointIO, checkpoint_epoch, epoch_checkpoint, 
 from .console import ModelsBar, epoch_progress, quiet_lightning
 from .curves import convergence_table, format_not_converged, plot_learning_curves
 from .data import FAMILIES, LibraryData, library_data, view_library_extents, with_nonfinite_count
-from .library import MODEL_JSON, check_keys, model_dir, read_model_json, save_model, write_classes_json
+from .library import (MODEL_JSON, check_keys, model_dir, read_model_json, save_model, verify_weights,
+                      write_classes_json)
 from .mlp import MLPParams
 from .recipe import RECIPE_CKPT_KEY, model_recipe, recipe_diff, recipe_key
 from .training import LibraryModule, TrainParams
@@ -145,6 +146,7 @@ def _finished(folder: Path, data: LibraryData, seed: int, recipe: Mapping[str, A
                           f"{'; '.join(diff[:8])}"
                           f"{f'; and {len(diff) - 8} more' if len(diff) > 8 else ''}); use another library_dir for "
                           f"this recipe, or delete {folder} to retrain it")
+    verify_weights(folder, info)  # a reused model's files must still be the ones trained (SHA-256 in model.json)
     return True
 
 

@@ -46,7 +46,7 @@ from .mlp import ThorMLP
 
 __all__ = ["MODEL_FORMAT", "MODEL_FORMAT_VERSION", "WEIGHTS_FILE", "BN_RECALIBRATED_FILE", "MODEL_JSON",
            "BN_STATISTICS", "model_dir", "save_model", "load_model", "read_model_json", "check_keys", "LoadedModel",
-           "ModelLibrary", "sha256_hex", "READABLE_VERSIONS", "CLASSES_JSON", "CLASSES_FORMAT", "write_classes_json",
+           "ModelLibrary", "sha256_hex", "verify_weights", "READABLE_VERSIONS", "CLASSES_JSON", "CLASSES_FORMAT", "write_classes_json",
            "read_classes_json"]
 
 log = logging.getLogger(__name__)
@@ -171,6 +171,16 @@ def _checked_bytes(path: Path, doc: Mapping[str, Any], folder: Path) -> bytes:
                                      f"{folder / MODEL_JSON}: the weights were changed or corrupted after training; "
                                      f"delete {folder} and train the model again")
     return blob
+
+
+def verify_weights(folder: str | Path, doc: Mapping[str, Any] | None = None) -> None:
+    """Check every file whose SHA-256 ``model.json`` records (the weights, the recalibrated BN statistics) without
+    building the model: a :class:`DatasetError` naming the file on a mismatch (what a reused model must pass)."""
+    folder = Path(folder)
+    doc = read_model_json(folder) if doc is None else doc
+    sums = doc.get("sha256")
+    for name in (sums if isinstance(sums, Mapping) else {}):
+        _checked_bytes(folder / str(name), doc, folder)
 
 
 def load_model(folder: str | Path, bn_statistics: str = "trained", warn_unchecked: bool = True) -> LoadedModel:
