@@ -48,6 +48,7 @@ def _app(name: str, args: list[str], tmp_path: Path, timeout: int = 600) -> subp
                           capture_output=True, text=True, env=_env(tmp_path), cwd=tmp_path, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_custom_experiment_from_meshes_to_the_table(shared_meshes, tmp_path):
     from thor2exp.render.library import posed_extent
     from thor2exp.render.mesh import load_textured_obj

@@ -556,6 +556,7 @@ def test_ablation_with_its_own_library_runs_through_the_evaluation(setup, tmp_pa
     _run_ablation(setup, name, tmp_path)
 
 
+@pytest.mark.slow
 def test_multirun_ablations_and_sigint(setup, tmp_path):
     import signal
     import time
@@ -584,6 +585,7 @@ def test_multirun_ablations_and_sigint(setup, tmp_path):
         assert not list((tmp_path / "o2").rglob("metrics.json")) and not list((tmp_path / "o2").rglob("*.tmp*"))
 
 
+@pytest.mark.slow
 def test_fusion_study_of_a_thor2_eval_sweep_as_subprocesses(setup, tmp_path):
     """The fusion study (issue 22; its other tests: tests/test_fusion_study.py): thor2-eval -m over three rules on
     the fixture's library, then thor2-fusion-study on the sweep folder: the replicate is the library, the table has

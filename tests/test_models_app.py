@@ -121,6 +121,7 @@ def test_group_through_the_app_equals_one_model_at_a_time(lib, tmp_path):
         assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), v
 
 
+@pytest.mark.slow
 def test_groups_trained_in_parallel_processes_equal_the_sequential_run(lib, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     from thor2exp.models.workers import thread_plan
@@ -415,6 +416,7 @@ def test_sigterm_to_the_main_pid_stops_every_worker_and_the_rerun_resumes_bit_id
     assert len(a) == 4 and a.keys() == b.keys() and all(a[k] == b[k] for k in a), [k for k in a if a[k] != b.get(k)]
 
 
+@pytest.mark.slow
 def test_ctrl_c_early_with_jobs_2_names_no_checkpoint_that_does_not_exist(lib, tmp_path):
     """SIGINT to the process group (a terminal's Ctrl-C) before any checkpoint: 130, no worker left, and the
     line says that no checkpoint was written (issue 21: it used to name checkpoints that did not exist)."""
