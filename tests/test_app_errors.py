@@ -150,3 +150,29 @@ def test_a_joblib_sweep_prints_no_configstore_warning(tmp_path):
     assert p.returncode == 0, err[-3000:]
     assert out.count("thor2-prepare summary") == 2 and "Joblib.Parallel" in err + out
     assert "ConfigStore schema" not in err + out and "automatic_schema_matching" not in err + out, err[-3000:]
+
+
+@pytest.mark.parametrize("sig, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_while_the_app_starts_is_one_line_not_a_traceback(tmp_path, sig, code):
+    """Ctrl-C / SIGTERM while Hydra composes and the app imports torch / Lightning (the first seconds of every
+    thor2-train): exit 130 / 143 with one line, as later in the run; before, a Ctrl-C there printed ~80 lines of
+    import traceback. Sent at several moments; a late one may meet the app's own runner, whose line is the same
+    kind."""
+    import signal
+    import time
+
+    from fabricate import make_synthetic_library
+
+    views = tmp_path / "views"
+    make_synthetic_library(views, azimuths=(0, 90, 180, 270), polars=(40, 140), size=(100, 75))
+    for delay in (0.6, 1.2, 2.0):
+        p = _popen("thor2-train", [f"dataset.root={views}", f"cache_dir={tmp_path / 'cache'}", "family=m1",
+                                   "colornet=grid8", "progress=false", f"library_dir={tmp_path / 'lib'}",
+                                   "train.epochs=1000"], tmp_path)
+        time.sleep(delay)
+        p.send_signal(getattr(signal, sig))
+        out, err = p.communicate(timeout=120)
+        lines = err.strip().splitlines()
+        assert p.returncode == code, (delay, p.returncode, err[-3000:])
+        assert len(lines) == 1 and lines[0].startswith(f"thor2-train: stopped by {sig} "), (delay, err[-3000:])
+        assert "to resume, run the same command again" in lines[0] and "Traceback" not in err

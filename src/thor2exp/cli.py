@@ -34,7 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .config import config_dir, config_search_path
 from .errors import CacheError, ConfigError, DatasetError, DiskFullError, Thor2Error, is_disk_full
-from .interrupt import Interrupted, handle_signals
+from .interrupt import Interrupted, handle_signals, startup_signals
 
 #: ``THOR2EXP_VERBOSE=1``: print the traceback of a typed error, not only its message.
 VERBOSE_ENV = "THOR2EXP_VERBOSE"
@@ -250,6 +250,28 @@ def hydra_error_line(e: BaseException, app: str) -> str:
     return text or type(e).__name__
 
 
+def _run_stoppable(name: str, entry: Callable[[], Any]) -> Any:
+    """``entry()`` with :func:`~thor2exp.interrupt.startup_signals`: a SIGINT / SIGTERM outside the app's own
+    runner (while Hydra composes the config, the app imports torch, or between the jobs of a sweep) prints one line
+    and exits with 130 / 143, whatever exception the interrupted code ended in."""
+    stopped: dict[str, int | None] = {"seen": None}
+    try:
+        with startup_signals() as stopped:
+            return entry()
+    except BaseException as e:
+        import signal
+
+        if isinstance(e, SystemExit) or not (stopped["seen"] is not None
+                                             or isinstance(e, (Interrupted, KeyboardInterrupt))):
+            raise
+        signum = stopped["seen"] or (e.signum if isinstance(e, Interrupted) else signal.SIGINT)
+        sys.stdout.flush()
+        print(f"{name}: stopped by {signal.Signals(signum).name} while starting a job (none of its work had "
+              f"begun; what earlier jobs finished is kept); to resume, run the same command again: "
+              f"{shlex.join([name, *sys.argv[1:]])}", file=sys.stderr, flush=True)
+        sys.exit(Interrupted(signum).exit_code)
+
+
 def hydra_app(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Wrap a ``@hydra.main`` entry point (the console script ``name``) so that what Hydra raises before the app
     function runs (config composition, override parsing, writing the run folder) prints one line and exits with
@@ -271,7 +293,7 @@ def hydra_app(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
             if not user_full:
                 os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra re-raises instead of printing and exiting with 1
             try:
-                return entry()
+                return _run_stoppable(name, entry)
             except Exception as e:
                 from hydra.errors import HydraException
                 from omegaconf.errors import OmegaConfBaseException

@@ -24,8 +24,8 @@ import signal
 import threading
 from typing import Iterator
 
-__all__ = ["Interrupted", "EXIT_CODES", "handle_signals", "ignore_interrupts_in_worker", "stop_workers",
-           "die_with_parent"]
+__all__ = ["Interrupted", "EXIT_CODES", "handle_signals", "startup_signals", "ignore_interrupts_in_worker",
+           "stop_workers", "die_with_parent"]
 
 #: Conventional exit status of a run stopped by a signal: 128 + the signal number.
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -72,6 +72,34 @@ def ignore_interrupts_in_worker() -> None:
 
 #: The signal that carries a Ctrl-C from the watcher thread to the main thread (see :func:`handle_signals`).
 _FORWARD = signal.SIGUSR1
+
+
+@contextlib.contextmanager
+def startup_signals() -> Iterator[dict[str, int | None]]:
+    """Around a whole console script: SIGINT / SIGTERM raise :class:`Interrupted` from the first line on, also
+    while Hydra composes the config and the app imports torch / Lightning (seconds, before :func:`handle_signals`
+    takes over with the workers). Without it a Ctrl-C then printed a traceback through those imports, and a
+    SIGINT in a run started with SIGINT ignored (``nohup ... &``) was lost until the app installed its handler.
+
+    Yields ``{"seen": signum | None}``: an exception raised inside an import can leave that module half
+    initialised, so what reaches the caller may be another error the interrupted import caused (a RecursionError
+    in numpy, an ImportError); the caller treats any exception after ``seen`` was set as the stop. A second
+    signal exits at once (``os._exit``). No worker exists yet at start-up; :func:`handle_signals` replaces these
+    handlers inside the app and restores them after. Everything is restored on leaving the block."""
+    state: dict[str, int | None] = {"seen": None}
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        if state["seen"] is not None:
+            os._exit(EXIT_CODES.get(state["seen"], 128 + int(state["seen"])))
+        state["seen"] = signum
+        raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, on_signal) for s in EXIT_CODES}
+    try:
+        yield state
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 @contextlib.contextmanager
