@@ -121,7 +121,6 @@ def test_group_through_the_app_equals_one_model_at_a_time(lib, tmp_path):
         assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), v
 
 
-@pytest.mark.slow
 def test_groups_trained_in_parallel_processes_equal_the_sequential_run(lib, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     from thor2exp.models.workers import thread_plan
@@ -362,7 +361,7 @@ def test_sigterm_and_sigint_ignored_at_start_exit_143_130_with_one_line(lib, tmp
         assert not list((tmp_path / "library").rglob("*tmp*")) and not (ckpt.parent / ".lock").exists()
 
 
-@pytest.mark.slow  # ~37 s: SIGTERM to the main PID with jobs=2 + bit-identical rerun (CI runs it; Ctrl-C with jobs=2 stays default)
+@pytest.mark.slow  # ~37 s: SIGTERM to the main PID with jobs=2 + bit-identical rerun (CI runs it)
 def test_sigterm_to_the_main_pid_stops_every_worker_and_the_rerun_resumes_bit_identically(lib, tmp_path,
                                                                                             monkeypatch):
     """jobs=2: SIGTERM to the main process alone (not its group) -> 143 within 20 s, no worker left; the line names
@@ -416,7 +415,7 @@ def test_sigterm_to_the_main_pid_stops_every_worker_and_the_rerun_resumes_bit_id
     assert len(a) == 4 and a.keys() == b.keys() and all(a[k] == b[k] for k in a), [k for k in a if a[k] != b.get(k)]
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # ~14 s (CI runs it; the default suite stops every app while it starts, test_app_errors)
 def test_ctrl_c_early_with_jobs_2_names_no_checkpoint_that_does_not_exist(lib, tmp_path):
     """SIGINT to the process group (a terminal's Ctrl-C) before any checkpoint: 130, no worker left, and the
     line says that no checkpoint was written (issue 21: it used to name checkpoints that did not exist)."""
