@@ -94,12 +94,21 @@ def startup_signals() -> Iterator[dict[str, int | None]]:
         state["seen"] = signum
         raise Interrupted(signum)
 
+    on_signal.thor2exp_startup = state  # type: ignore[attr-defined]  (startup_signal_seen reads it)
     previous = {s: signal.signal(s, on_signal) for s in EXIT_CODES}
     try:
         yield state
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def startup_signal_seen() -> int | None:
+    """The signal :func:`startup_signals` has taken, if its handler is the one installed now and it has taken one;
+    else ``None`` (also inside :func:`handle_signals`, whose handler is installed then). Lets code between the two
+    (an app function before its runner starts) tell an error caused by an interrupted import from a real one."""
+    state = getattr(signal.getsignal(signal.SIGINT), "thor2exp_startup", None)
+    return None if state is None else state["seen"]
 
 
 @contextlib.contextmanager
@@ -137,8 +146,15 @@ def handle_signals() -> Iterator[None]:
     main = threading.main_thread().ident
 
     def watch() -> None:  # runs with SIGINT blocked too (inherited), so only sigtimedwait takes it
+        # Every other signal blocked here as well, so that none is delivered to this thread: CPython's
+        # sigtimedwait, interrupted by a handled signal (EINTR) when its timeout is up, returns a siginfo it never
+        # filled in (garbage, not None), which was taken for a Ctrl-C ("stopped by SIGINT" with no SIGINT sent:
+        # a submitit job, whose SIGUSR2 / SIGCONT handlers ran on this thread). Process-directed signals go to
+        # the main thread, where Python runs their handlers anyway. And only a siginfo that says SIGINT counts.
+        signal.pthread_sigmask(signal.SIG_BLOCK, signal.valid_signals())
         while not stop.is_set():
-            if signal.sigtimedwait({signal.SIGINT}, 0.2) is not None and not stop.is_set():
+            info = signal.sigtimedwait({signal.SIGINT}, 0.2)
+            if info is not None and info.si_signo == signal.SIGINT and not stop.is_set():
                 signal.pthread_kill(main, _FORWARD)
 
     watcher = threading.Thread(target=watch, name="thor2exp-sigint", daemon=True)
