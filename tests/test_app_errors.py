@@ -152,6 +152,20 @@ def test_a_joblib_sweep_prints_no_configstore_warning(tmp_path):
     assert "ConfigStore schema" not in err + out and "automatic_schema_matching" not in err + out, err[-3000:]
 
 
+def _wait_until_caught(p: subprocess.Popen, signum: int, timeout: float = 60.0) -> None:
+    """Until the process ``p`` has a handler for ``signum`` (Linux: the SigCgt mask of /proc/<pid>/status)."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and p.poll() is None:
+        status = Path(f"/proc/{p.pid}/status").read_text()
+        mask = int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith("SigCgt:")), 16)
+        if mask >> (int(signum) - 1) & 1:
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"no handler for signal {signum} in {p.args[0]} after {timeout} s (exit {p.poll()})")
+
+
 @pytest.mark.parametrize("sig, code", [("SIGINT", 130), ("SIGTERM", 143)])
 def test_a_signal_while_the_app_starts_is_one_line_not_a_traceback(tmp_path, sig, code):
     """Ctrl-C / SIGTERM while Hydra composes and the app imports torch / Lightning (the first seconds of every
@@ -165,10 +179,13 @@ def test_a_signal_while_the_app_starts_is_one_line_not_a_traceback(tmp_path, sig
 
     views = tmp_path / "views"
     make_synthetic_library(views, azimuths=(0, 90, 180, 270), polars=(40, 140), size=(100, 75))
-    for delay in (0.6, 1.2, 2.0):
+    for delay in (0.0, 0.6, 1.2, 2.0):
         p = _popen("thor2-train", [f"dataset.root={views}", f"cache_dir={tmp_path / 'cache'}", "family=m1",
                                    "colornet=grid8", "progress=false", f"library_dir={tmp_path / 'lib'}",
                                    "train.epochs=1000"], tmp_path)
+        # the moments count from when the console script's handlers are in (Python imports thor2exp.cli and Hydra
+        # first: ~0.2 s here, longer on a loaded machine, a window docs/ARCHITECTURE.md names)
+        _wait_until_caught(p, signal.SIGTERM)
         time.sleep(delay)
         p.send_signal(getattr(signal, sig))
         out, err = p.communicate(timeout=120)
@@ -176,3 +193,47 @@ def test_a_signal_while_the_app_starts_is_one_line_not_a_traceback(tmp_path, sig
         assert p.returncode == code, (delay, p.returncode, err[-3000:])
         assert len(lines) == 1 and lines[0].startswith(f"thor2-train: stopped by {sig} "), (delay, err[-3000:])
         assert "to resume, run the same command again" in lines[0] and "Traceback" not in err
+
+
+def test_an_error_that_a_start_up_signal_caused_in_the_app_function_is_the_stop(tmp_path):
+    """A signal that interrupts the app function's imports (before its runner installs the run's handler) can come
+    out as another error, an ImportError of a half-initialised module; Hydra would report that with "Error
+    executing job with overrides: ..." before our line. As a subprocess, with Hydra and the console-script
+    wrappers of thor2exp.cli, the signal raised at a fixed point: exit 130, one line (fails without
+    cli.stoppable_task)."""
+    script = tmp_path / "app.py"
+    script.write_text(
+        "import signal\n"
+        "import hydra\n"
+        "from thor2exp import cli\n"
+        "from thor2exp.interrupt import Interrupted\n"
+        "@cli.hydra_app('thor2-demo')\n"
+        "@hydra.main(config_path=None, version_base='1.3')\n"
+        "@cli.stoppable_task\n"
+        "def app(cfg):\n"
+        "    try:\n"
+        "        signal.raise_signal(signal.SIGINT)\n"
+        "    except Interrupted:\n"
+        "        raise ImportError('cannot import name x from partially initialized module y')\n"
+        "    raise AssertionError('the signal was not taken')\n"
+        "app()\n")
+    p = subprocess.run([sys.executable, str(script), f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 130, p.stderr[-3000:]
+    assert len(lines) == 1 and lines[0].startswith("thor2-demo: stopped by SIGINT while starting a job"), p.stderr
+
+
+def test_an_error_without_a_start_up_signal_stays_what_it_is():
+    """stoppable_task changes nothing when no signal came: the app's own error reaches Hydra's handling."""
+    from thor2exp.interrupt import startup_signal_seen, startup_signals
+
+    def failing(cfg):
+        raise ImportError("a real one")
+
+    assert startup_signal_seen() is None
+    with startup_signals() as state:
+        assert startup_signal_seen() is None and state["seen"] is None
+        with pytest.raises(ImportError, match="a real one"):
+            cli.stoppable_task(failing)(None)
+    assert startup_signal_seen() is None

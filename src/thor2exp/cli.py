@@ -34,7 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .config import config_dir, config_search_path
 from .errors import CacheError, ConfigError, DatasetError, DiskFullError, Thor2Error, is_disk_full
-from .interrupt import Interrupted, handle_signals, startup_signals
+from .interrupt import Interrupted, handle_signals, startup_signal_seen, startup_signals
 
 #: ``THOR2EXP_VERBOSE=1``: print the traceback of a typed error, not only its message.
 VERBOSE_ENV = "THOR2EXP_VERBOSE"
@@ -272,6 +272,26 @@ def _run_stoppable(name: str, entry: Callable[[], Any]) -> Any:
         sys.exit(Interrupted(signum).exit_code)
 
 
+def stoppable_task(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
+    """Under ``@hydra.main``: an error inside the app function after a start-up signal (the interrupted import of
+    torch / the app module can end in an ``ImportError`` or a ``RecursionError``) is raised as the
+    :class:`~thor2exp.interrupt.Interrupted` it is. Hydra reports an ``Exception`` of the app function with its own
+    line ("Error executing job with overrides: ...") before re-raising it; ``Interrupted`` (a
+    ``BaseException``) passes through, and :func:`_run_stoppable` prints the one line."""
+
+    @functools.wraps(task)
+    def guarded(cfg: DictConfig) -> Any:
+        try:
+            return task(cfg)
+        except Exception as e:
+            seen = startup_signal_seen()
+            if seen is None:
+                raise
+            raise Interrupted(seen) from e
+
+    return guarded
+
+
 def hydra_app(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Wrap a ``@hydra.main`` entry point (the console script ``name``) so that what Hydra raises before the app
     function runs (config composition, override parsing, writing the run folder) prints one line and exits with
@@ -327,6 +347,7 @@ def hydra_app(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
 
 @hydra_app("thor2-colornet")
 @hydra.main(config_path=CONF_PATH, config_name="colornet_app", version_base="1.3")
+@stoppable_task
 def colornet(cfg: DictConfig) -> None:
     """Build or load the Mapper colour network, print its summary and draw it (thor2-colornet)."""
     from thor2exp.color.app import run_colornet
@@ -336,6 +357,7 @@ def colornet(cfg: DictConfig) -> None:
 
 @hydra_app("thor2-render")
 @hydra.main(config_path=CONF_PATH, config_name="render_app", version_base="1.3")
+@stoppable_task
 def render(cfg: DictConfig) -> None:
     """Render the synthetic view-sphere library and/or cluttered test scenes (thor2-render)."""
     from thor2exp.render.app import run_render
@@ -345,6 +367,7 @@ def render(cfg: DictConfig) -> None:
 
 @hydra_app("thor2-prepare")
 @hydra.main(config_path=CONF_PATH, config_name="prepare_app", version_base="1.3")
+@stoppable_task
 def prepare(cfg: DictConfig) -> None:
     """Pre-compute (cache) TOPS / TOPS2 descriptors for a dataset (thor2-prepare)."""
     from thor2exp.data.app import run_prepare
@@ -354,6 +377,7 @@ def prepare(cfg: DictConfig) -> None:
 
 @hydra_app("thor2-main")
 @hydra.main(config_path=CONF_PATH, config_name="main", version_base="1.3")
+@stoppable_task
 def main(cfg: DictConfig) -> None:
     """The end-to-end main job on the configured dataset (thor2-main)."""
     from thor2exp.experiments.main import run_main
@@ -363,6 +387,7 @@ def main(cfg: DictConfig) -> None:
 
 @hydra_app("thor2-run")
 @hydra.main(config_path=CONF_PATH, config_name="run", version_base="1.3")
+@stoppable_task
 def run(cfg: DictConfig) -> None:
     """The composed pipeline: colour network -> views -> descriptors -> library -> evaluation (thor2-run)."""
     from thor2exp.experiments.pipeline import run_pipeline
@@ -386,6 +411,7 @@ def fusion_study() -> None:
 
 @hydra_app("thor2-vit")
 @hydra.main(config_path=CONF_PATH, config_name="vit_app", version_base="1.3")
+@stoppable_task
 def vit(cfg: DictConfig) -> None:
     """Train / evaluate the RGB-D ViT baseline on crops (thor2-vit, docs/vit.md)."""
     from thor2exp.models.vit_app import run_vit
@@ -404,6 +430,7 @@ def cache() -> None:
 
 @hydra_app("thor2-train")
 @hydra.main(config_path=CONF_PATH, config_name="train_app", version_base="1.3")
+@stoppable_task
 def train(cfg: DictConfig) -> None:
     """Train the M1 / M2 view-set model libraries (thor2-train)."""
     from thor2exp.models.app import run_train
@@ -413,6 +440,7 @@ def train(cfg: DictConfig) -> None:
 
 @hydra_app("thor2-eval")
 @hydra.main(config_path=CONF_PATH, config_name="eval_app", version_base="1.3")
+@stoppable_task
 def evaluate(cfg: DictConfig) -> None:
     """Evaluate THOR / M2 only / THOR2 with a trained library on a frame dataset (thor2-eval)."""
     from thor2exp.eval.app import run_eval
@@ -422,6 +450,7 @@ def evaluate(cfg: DictConfig) -> None:
 
 @hydra_app("thor2-recognize")
 @hydra.main(config_path=CONF_PATH, config_name="recognize_app", version_base="1.3")
+@stoppable_task
 def recognize(cfg: DictConfig) -> None:
     """thor2-recognize: labels for every frame of a folder with a trained library (docs/recognize.md)."""
     from thor2exp.robot.app import run_recognize
