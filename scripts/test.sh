@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set everything up, then run the test suite. Extra args go to pytest.
-#   bash scripts/test.sh            # the default suite: fast, hermetic, the slow tests excluded (~10 min on 2 cores)
+#   bash scripts/test.sh            # the default suite: fast, hermetic, the slow tests excluded (< 10 min on 2 cores)
 #   bash scripts/test.sh --all      # everything, the slow tests too (what CI runs); THOR2EXP_TESTS=all does the same
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -416,6 +416,7 @@ def _dims(base: Path) -> Path:
     return p
 
 
+@pytest.mark.slow  # ~20 s with the ViT row (CI runs it; the other thor2-eval subprocess tests stay)
 def test_subprocess_cli(setup, vit_run, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
                THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")

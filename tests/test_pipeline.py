@@ -109,6 +109,7 @@ def test_a_misspelt_key_or_missing_dataset_fails_naming_it(tmp_path):
                                "render.objects.manifest=x.yaml"]), tmp_path / "r")
 
 
+@pytest.mark.slow  # ~50 s: the smoke pipeline twice (CI runs it; thor2-main end to end stays in the default suite)
 def test_smoke_runs_end_to_end_reuses_stages_and_is_deterministic(tmp_path, capsys):
     from thor2exp.experiments.pipeline import run_pipeline
 

@@ -125,6 +125,7 @@ def test_app_as_subprocess(data, tmp_path):
     assert len(list((tmp_path / "sweep").rglob("vit_summary.json"))) == 2
 
 
+@pytest.mark.slow  # ~13 s: two subprocess trainings (CI runs it)
 def test_sigint_keeps_the_epoch_checkpoint_and_a_rerun_resumes(data, tmp_path):
     import signal
     import time
