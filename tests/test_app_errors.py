@@ -188,7 +188,13 @@ def test_a_signal_while_the_app_starts_is_one_line_not_a_traceback(tmp_path, sig
         _wait_until_caught(p, signal.SIGTERM)
         time.sleep(delay)
         p.send_signal(getattr(signal, sig))
-        out, err = p.communicate(timeout=120)
+        try:
+            out, err = p.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out, err = p.communicate()
+            raise AssertionError(f"{sig} {delay} s after the handlers were in: still running 120 s later; "
+                                 f"stderr: {err[-3000:]}") from None
         lines = err.strip().splitlines()
         assert p.returncode == code, (delay, p.returncode, err[-3000:])
         assert len(lines) == 1 and lines[0].startswith(f"thor2-train: stopped by {sig} "), (delay, err[-3000:])

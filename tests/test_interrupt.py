@@ -50,3 +50,31 @@ def test_a_real_sigint_still_stops_the_block():
         raise AssertionError("no Interrupted")
     except Interrupted as e:
         assert e.signum == signal.SIGINT and time.monotonic() - t0 < 2.0, time.monotonic() - t0
+
+
+def test_a_start_up_signal_that_library_code_swallowed_still_stops_the_run(capsys):
+    """A start-up SIGTERM whose Interrupted a bare ``except:`` (an import, a ``__del__``) swallowed: the app's
+    runner does not start (handle_signals raises it at its entry), and a console script whose entry returned
+    anyway exits 143 with the one line instead of 0."""
+    import pytest
+
+    from thor2exp import cli
+    from thor2exp.interrupt import Interrupted, startup_signals
+
+    def swallow() -> None:
+        try:
+            signal.raise_signal(signal.SIGTERM)
+        except BaseException:  # noqa: BLE001  (what the library code did)
+            pass
+
+    with startup_signals():
+        swallow()
+        with pytest.raises(Interrupted) as e:
+            with handle_signals():
+                raise AssertionError("the runner's block began")
+    assert e.value.signum == signal.SIGTERM
+
+    with pytest.raises(SystemExit) as stop:
+        cli._run_stoppable("thor2-demo", swallow)
+    assert stop.value.code == 143
+    assert capsys.readouterr().err.startswith("thor2-demo: stopped by SIGTERM while starting a job")

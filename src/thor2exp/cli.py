@@ -257,7 +257,10 @@ def _run_stoppable(name: str, entry: Callable[[], Any]) -> Any:
     stopped: dict[str, int | None] = {"seen": None}
     try:
         with startup_signals() as stopped:
-            return entry()
+            result = entry()
+            if stopped["seen"] is not None:  # taken, but its Interrupted was swallowed on the way (a bare except)
+                raise Interrupted(stopped["seen"])
+            return result
     except BaseException as e:
         import signal
 

@@ -135,6 +135,11 @@ def handle_signals() -> Iterator[None]:
         stop_workers()
         raise Interrupted(signum)
 
+    # A start-up signal (startup_signals) whose Interrupted some library code swallowed (a bare ``except:`` in an
+    # import, a ``__del__``) has still stopped the run: nothing starts after it.
+    early = startup_signal_seen()
+    if early is not None:
+        raise Interrupted(early)
     previous = {s: signal.signal(s, on_signal) for s in (*EXIT_CODES, _FORWARD)}
     # multiprocessing starts its resource tracker with SIGINT / SIGTERM blocked and *unblocks* them afterwards,
     # which would undo the block below: start it first (a no-op when it runs already).
