@@ -300,6 +300,7 @@ def test_key_mismatch_and_empty_dataset(setup, tmp_path):
         run_eval(compose_cfg("eval_app", eval_over(setup, library=str(tmp_path / "nope"))), tmp_path / "r3")
 
 
+@pytest.mark.slow  # ~11 s (CI runs it; the fusion rules' unit tests stay)
 def test_fitted_fusion_fits_on_the_librarys_validation_rows_only(setup, tmp_path):
     """fusion_calibrated / fusion_percentile: the fit comes from the library's own validation rows (views_root from
     the train run folder, or given), is cached once per library and recorded in metrics.json; with the scenes'

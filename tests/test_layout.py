@@ -398,5 +398,6 @@ def test_ci_runs_the_slow_tests_and_the_default_suite_does_not(tmp_path):
         return r.stdout
 
     assert "1 passed, 1 deselected" in run()
-    assert "2 passed" in run("--all") and "deselected" not in run("--all")
+    everything = run("--all")
+    assert "2 passed" in everything and "deselected" not in everything
     assert "2 passed" in run(THOR2EXP_TESTS="all")

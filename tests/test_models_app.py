@@ -121,6 +121,7 @@ def test_group_through_the_app_equals_one_model_at_a_time(lib, tmp_path):
         assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), v
 
 
+@pytest.mark.slow  # ~25 s: jobs=2 and jobs=1 trainings as subprocesses (CI runs it)
 def test_groups_trained_in_parallel_processes_equal_the_sequential_run(lib, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     from thor2exp.models.workers import thread_plan
@@ -480,6 +481,7 @@ def _stop_after(monkeypatch, epoch: int):
     monkeypatch.setattr(train_app, "epoch_progress", progress)
 
 
+@pytest.mark.slow  # ~15 s: four trainings (CI runs it)
 def test_resume_is_bit_identical_before_and_after_the_first_checkpoint(lib, tmp_path, monkeypatch):
     """jobs=1, in-process: a run stopped after epoch 3 of 6 (the checkpoint of epoch 2 is the last) and one stopped
     after epoch 1 (no checkpoint yet) both finish, when rerun, with the uninterrupted run's weights, byte for byte; weights=best
@@ -656,6 +658,7 @@ train()
 """
 
 
+@pytest.mark.slow  # ~11 s (CI runs it; the in-process full-disk tests stay)
 def test_full_disk_as_a_subprocess_one_line_exit_2(lib, tmp_path):
     script = tmp_path / "full.py"
     script.write_text(_FULL_DISK_SCRIPT)
@@ -669,6 +672,7 @@ def test_full_disk_as_a_subprocess_one_line_exit_2(lib, tmp_path):
     assert "Traceback" not in p.stderr and not list((tmp_path / "library").rglob("*tmp*"))
 
 
+@pytest.mark.slow  # ~11 s: a subprocess training (CI runs it)
 def test_output_is_quiet_one_bar_and_one_line_per_group(lib, tmp_path):
     """No Lightning boilerplate, our models bar only (progress=false: none, checked by the signal tests), one
     summary line per trained (family, view set)."""

@@ -118,6 +118,7 @@ def test_load_errors(setup, tmp_path):  # noqa: F811
         Recognizer.load(setup["train_run"], method="thor3")
 
 
+@pytest.mark.slow  # ~14 s (CI runs it; the recogniser's in-process tests stay)
 def test_recognize_app_subprocess(setup, frames, rec, tmp_path):  # noqa: F811
     import json
     import subprocess

@@ -113,6 +113,7 @@ def test_bad_keys_fail_naming_themselves(data, tmp_path):
         run_vit(_cfg(data, tmp_path, ["crops.size=32", "trainer.fast_dev_run=true"]), tmp_path / "run")
 
 
+@pytest.mark.slow  # ~12 s (CI runs it; the in-process ViT app tests stay)
 def test_app_as_subprocess(data, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
                THOR2EXP_OUTPUTS=str(tmp_path / "out"), OMP_NUM_THREADS="1")
