@@ -185,6 +185,7 @@ def test_every_app_applies_one_workers_rule(tmp_path, cache):
         assert "workers=0: must be an integer >= 1, or -1 for one per CPU core" in _one_error(r, name), name
 
 
+@pytest.mark.slow  # ~11 s: two colour-network builds as subprocesses (CI runs it)
 def test_colornet_rebuild_warning_does_not_contradict_itself(tmp_path):
     from thor2exp.color import get_or_build
     from thor2exp.color.network import params_key

@@ -92,6 +92,7 @@ def test_custom_experiment_from_meshes_to_the_table(shared_meshes, tmp_path):
         set(metrics["settings"]["rules"]["codes"]) == {n for n, _ in MESHES}
 
 
+@pytest.mark.slow  # ~11 s (CI runs it; thor2-eval's class-list refusal stays in the default suite)
 def test_custom_experiment_refuses_a_dataset_of_other_classes(shared_meshes, tmp_path):
     manifest = write_manifest(tmp_path / "my_meshes", shared_meshes)
     other = tmp_path / "other_scenes"
