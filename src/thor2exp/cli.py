@@ -258,7 +258,7 @@ def _run_stoppable(name: str, entry: Callable[[], Any]) -> Any:
     try:
         with startup_signals() as stopped:
             result = entry()
-            if stopped["seen"] is not None:  # taken, but its Interrupted was swallowed on the way (a bare except)
+            if stopped["seen"] is not None:  # taken, but library code swallowed its Interrupted
                 raise Interrupted(stopped["seen"])
             return result
     except BaseException as e:

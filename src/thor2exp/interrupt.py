@@ -24,8 +24,8 @@ import signal
 import threading
 from typing import Iterator
 
-__all__ = ["Interrupted", "EXIT_CODES", "handle_signals", "startup_signals", "ignore_interrupts_in_worker",
-           "stop_workers", "die_with_parent"]
+__all__ = ["Interrupted", "EXIT_CODES", "handle_signals", "startup_signals", "startup_signal_seen",
+           "ignore_interrupts_in_worker", "stop_workers", "die_with_parent"]
 
 #: Conventional exit status of a run stopped by a signal: 128 + the signal number.
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -135,8 +135,8 @@ def handle_signals() -> Iterator[None]:
         stop_workers()
         raise Interrupted(signum)
 
-    # A start-up signal (startup_signals) whose Interrupted some library code swallowed (a bare ``except:`` in an
-    # import, a ``__del__``) has still stopped the run: nothing starts after it.
+    # A start-up signal (startup_signals) whose Interrupted some library code swallowed (a catch-all handler in
+    # an import, a ``__del__``) has still stopped the run: nothing starts after it.
     early = startup_signal_seen()
     if early is not None:
         raise Interrupted(early)
